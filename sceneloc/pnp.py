@@ -1,4 +1,5 @@
-"""Camera pose from 2D-3D correspondences: RANSAC PnP (OpenCV) + LM refinement on the inliers.
+"""Camera pose from 2D-3D correspondences: RANSAC PnP (OpenCV), LM refinement on the inliers (OpenCV),
+then one robust (Cauchy) refinement with pycolmap.
 
 Pure geometry, no network: the localizer feeds it predicted scene coordinates, the benchmark's SIFT
 baseline feeds it matched points. Pixel coordinates must be consistent with K (sceneloc uses COLMAP's
@@ -11,6 +12,7 @@ from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
+import pycolmap
 
 from .geometry import cam_from_world_from_rvec_tvec, is_rigid, project, rvec_tvec_from_cam_from_world
 
@@ -22,6 +24,11 @@ DEFAULT_FLAGS = cv2.USAC_FAST
 DEFAULT_ITERATIONS = 1000
 DEFAULT_CONFIDENCE = 0.9999
 DEFAULT_MIN_INLIERS = 20
+# Cauchy loss scale of the last refinement, as a fraction of the inlier threshold. Plain least squares lets the
+# inliers far from the pose pull as hard as the good ones; on network predictions (150 frames of the default
+# synthetic scene, 20 px threshold) the Cauchy step raised 5cm/5deg from 93.3% to 96.0% (10-minute model) and
+# from 80.7% to 86.7% (5-minute model) at about 3 ms per query; scales 0.1-0.4 of the threshold did equally well.
+ROBUST_SCALE = 0.25
 DEFAULT_MIN_SPREAD = 0.02  # inlier points must spread over at least 2% of their depth (second principal axis)
 FLAG_NAMES = {
     "p3p": cv2.SOLVEPNP_P3P, "ap3p": cv2.SOLVEPNP_AP3P, "epnp": cv2.SOLVEPNP_EPNP, "sqpnp": cv2.SOLVEPNP_SQPNP,
@@ -71,12 +78,13 @@ def solve_pose(uv_n2: np.ndarray, xyz_n3: np.ndarray, K: np.ndarray, threshold_p
                iterations: int = DEFAULT_ITERATIONS, confidence: float = DEFAULT_CONFIDENCE,
                flags: int = DEFAULT_FLAGS, min_inliers: int = DEFAULT_MIN_INLIERS, refine: bool = True,
                min_spread: float = DEFAULT_MIN_SPREAD, min_inlier_ratio: float = 0.0,
-               seed: int | None = 0) -> PnPResult:
+               seed: int | None = 0, robust_scale: float = ROBUST_SCALE) -> PnPResult:
     """cam_from_world from pixel coordinates (n, 2) and world points (n, 3), robust to outliers.
 
     ``threshold_px`` is the inlier threshold in pixels of the given uv. Non-finite correspondences are
     ignored. After RANSAC, the pose is refined with Levenberg-Marquardt on the inliers, the inliers are
-    re-collected under the refined pose and refined once more if they changed. A result with fewer than
+    re-collected under the refined pose and refined once more if they changed; last, pycolmap refines it on
+    the inliers with a Cauchy loss of scale ``robust_scale * threshold_px`` (0 skips this step). A result with fewer than
     ``min_inliers`` inliers or a smaller fraction than ``min_inlier_ratio`` of all correspondences given,
     inliers that are degenerate (their 3D points spread along less than two axes by
     ``min_spread`` times their median depth), or a non-finite or non-rigid pose, is ``ok=False`` with a reason.
@@ -131,6 +139,12 @@ def solve_pose(uv_n2: np.ndarray, xyz_n3: np.ndarray, K: np.ndarray, threshold_p
             cam_from_world, err, inliers = refined, err_new, inl_new
             if not changed or inliers.sum() < 4:
                 break
+        if robust_scale > 0 and inliers.sum() >= 4:
+            robust = _robust_refine(cam_from_world, uv, xyz, inliers, K, robust_scale * threshold_px)
+            if robust is not None:
+                err_new = reprojection_errors(uv, xyz, K, robust)
+                if (err_new < threshold_px).sum() >= 0.9 * inliers.sum():  # same guard as above
+                    cam_from_world, err, inliers = robust, err_new, err_new < threshold_px
     t_refine = 1000 * (time.perf_counter() - t1)
     errors = np.full(n, np.inf)
     errors[idx] = err
@@ -157,6 +171,23 @@ def solve_pose(uv_n2: np.ndarray, xyz_n3: np.ndarray, K: np.ndarray, threshold_p
         result.reason = (f"degenerate inliers: the {result.num_inliers} inlier points span only {100 * spread:.1f} cm "
                          f"at {depth:.2f} m")
     return result
+
+
+def _robust_refine(cam_from_world: np.ndarray, uv: np.ndarray, xyz: np.ndarray, inliers: np.ndarray, K: np.ndarray,
+                   scale_px: float) -> np.ndarray | None:
+    """pycolmap's pose refinement (Ceres, Cauchy loss of ``scale_px``) on the inliers; None if it fails."""
+    cam = pycolmap.Camera(model="PINHOLE", width=max(1, int(round(2 * K[0, 2]))), height=max(1, int(round(2 * K[1, 2]))),
+                          params=[K[0, 0], K[1, 1], K[0, 2], K[1, 2]])
+    opts = pycolmap.AbsolutePoseRefinementOptions()
+    opts.loss_function_scale = float(scale_px)
+    start = pycolmap.Rigid3d(pycolmap.Rotation3d(cam_from_world[:3, :3]), cam_from_world[:3, 3])
+    out = pycolmap.refine_absolute_pose(start, np.ascontiguousarray(uv), np.ascontiguousarray(xyz),
+                                        np.ascontiguousarray(inliers), cam, opts)
+    if not out:
+        return None
+    refined = np.eye(4)
+    refined[:3] = out["cam_from_world"].matrix()
+    return refined if np.all(np.isfinite(refined)) else None
 
 
 def inlier_spread(xyz_n3: np.ndarray, cam_from_world: np.ndarray) -> tuple[float, float]:

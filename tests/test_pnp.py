@@ -99,3 +99,18 @@ def test_degenerate_inliers_give_no_pose():
     assert not r.ok and r.cam_from_world is None and "degenerate" in r.reason
     r = solve_pose(uv, xyz, K, threshold_px=5.0)  # USAC sees the degeneracy itself
     assert not r.ok and r.cam_from_world is None and ("degenerate" in r.reason or "no pose" in r.reason)
+
+
+def test_robust_refinement_resists_inliers_that_are_off(tiny_scene):
+    # a quarter of the points 6-14 px off in one direction: inside the 20 px threshold, so least squares
+    # bends the pose towards them; the Cauchy step should keep to the exact three quarters
+    uv, xyz, K, gt, _ = _correspondences(tiny_scene, outlier_fraction=0.0, pixel_noise=0.5, seed=4)
+    rng = np.random.default_rng(5)
+    off = rng.random(len(uv)) < 0.25
+    uv[off] += np.array([1.0, 0.3]) * rng.uniform(6, 14, (off.sum(), 1))
+    plain = solve_pose(uv, xyz, K, threshold_px=20.0, robust_scale=0.0)
+    robust = solve_pose(uv, xyz, K, threshold_px=20.0)
+    assert plain.ok and robust.ok
+    good = ~off & np.isfinite(xyz).all(1)
+    assert np.median(robust.reprojection_errors_px[good]) < 0.5 * np.median(plain.reprojection_errors_px[good])
+    assert pose_error(robust.cam_from_world, gt)[0] < 0.5 * pose_error(plain.cam_from_world, gt)[0]
