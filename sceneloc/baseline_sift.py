@@ -15,7 +15,6 @@ Query (``SiftBaseline.localize``):
 """
 from __future__ import annotations
 
-import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -27,6 +26,7 @@ import pycolmap
 from .atomic import atomic_path
 from .errors import InputError
 from .pnp import solve_pose
+from .system import cpu_threads
 
 RETRIEVAL_FILE = "retrieval.npz"
 VOCAB_WORDS = 512
@@ -59,7 +59,7 @@ def extraction_options(max_features: int = 8192, first_octave: int = -1) -> pyco
     opts.max_image_size = 1600  # as sceneloc.mapping extracts the map's features
     opts.sift.max_num_features = int(max_features)
     opts.sift.first_octave = int(first_octave)
-    opts.num_threads = min(os.cpu_count() or 1, 4)
+    opts.num_threads = min(cpu_threads(), 4)
     return opts
 
 

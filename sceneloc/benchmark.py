@@ -8,39 +8,27 @@ score it against the ground truth. Outputs (see data_specs/benchmark_report.md):
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import os
 import platform
 import shutil
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from tqdm import tqdm
 
 from .atomic import write_text_atomic
 from .data import Scene, list_scenes, load_scene
 from .errors import InputError
 from .geometry import camera_center, quat_wxyz_from_matrix
+from .benchmark_methods import MethodRun, SiftBuild, run_sceneloc, run_sift, sfm_map
 from .metrics import BUCKETS, average, frame_errors, json_safe, summarize
 
 METHODS = ("sceneloc", "sift")
 METHOD_COLOURS = {"sceneloc": (200, 90, 20), "sift": (30, 120, 230)}  # BGR: blue, orange; fixed across plots
 REPORT_VERSION = 1
-
-
-@dataclass
-class MethodRun:
-    """Per-frame outcome of one method on one scene (test frames in scene order)."""
-
-    method: str
-    cam_from_world: list[np.ndarray | None] = field(default_factory=list)  # None = failed
-    query_ms: list[float] = field(default_factory=list)
-    build_s: float | None = None
-    map_bytes: int | None = None
-    notes: list[str] = field(default_factory=list)
 
 
 # --- small helpers ---------------------------------------------------------------------------------
@@ -83,86 +71,6 @@ def environment(device: str) -> dict:
         "gpu": torch.cuda.get_device_name(0) if dev.type == "cuda" else None,
         "torch_threads": torch.get_num_threads(), "cpu_count": os.cpu_count(), "cpu": cpu,
     }
-
-
-# --- the two methods -------------------------------------------------------------------------------
-
-def _localize_all(scene: Scene, run: MethodRun, localize_fn, progress: bool) -> None:
-    """Localize every test frame; the time counted is the method's call (image decoding excluded)."""
-    for frame in tqdm(scene.test, desc=f"benchmark: {scene.name} {run.method}", unit="frame", disable=not progress):
-        image = scene.load_color(frame)
-        t0 = time.perf_counter()
-        status, cam_from_world = localize_fn(image)
-        run.query_ms.append(1000 * (time.perf_counter() - t0))
-        ok = status == "ok" and cam_from_world is not None and np.all(np.isfinite(cam_from_world))
-        run.cam_from_world.append(np.asarray(cam_from_world, np.float64) if ok else None)
-
-
-def run_sceneloc(scene: Scene, train_source: Path, model_path: Path, reuse: bool, minutes: float | None,
-                 iterations: int | None, device: str, progress: bool, extra_build_s: float = 0.0) -> MethodRun:
-    from .localize import Localizer
-
-    run = MethodRun("sceneloc")
-    if reuse:
-        training = _model_meta(model_path).get("training") or {}
-        secs = training.get("seconds")
-        if isinstance(secs, (int, float)):
-            run.build_s = float(secs) + extra_build_s
-            run.notes.append(f"model reused from {model_path}; build time = the training time its file records")
-        else:
-            run.build_s = None
-            run.notes.append(f"model reused from {model_path}; its file records no training time")
-    else:
-        from .training import train
-
-        t0 = time.perf_counter()
-        train(train_source, model_path, minutes=minutes, iterations=iterations, device=device, progress=progress)
-        run.build_s = time.perf_counter() - t0 + extra_build_s
-    run.map_bytes = model_path.stat().st_size
-    localizer = Localizer(model_path, device=device)
-
-    def fn(image):
-        r = localizer.localize(image, K=scene.K)
-        return r.status, r.cam_from_world
-
-    _localize_all(scene, run, fn, progress)
-    return run
-
-
-def _model_meta(path: Path) -> dict:
-    try:
-        from .model import describe_model
-
-        return describe_model(path)
-    except Exception:  # noqa: BLE001 - metadata is optional here
-        return {}
-
-
-def run_sift(scene: Scene, map_dir: Path, prebuilt: bool, progress: bool, extra_build_s: float = 0.0) -> MethodRun:
-    """``prebuilt``: map_dir already holds an SfM map of the training images (``--poses sfm``)."""
-    from .baseline_sift import SiftBaseline
-
-    run = MethodRun("sift")
-    t0 = time.perf_counter()
-    baseline = SiftBaseline(map_dir) if prebuilt else SiftBaseline.build(scene, map_dir, progress=progress)[0]
-    run.build_s = time.perf_counter() - t0 + extra_build_s
-    run.map_bytes = baseline.query_bytes()  # what a query needs, not the whole database (all keypoints)
-
-    def fn(image):
-        r = baseline.localize(image, scene.K)
-        return r.status, r.cam_from_world
-
-    _localize_all(scene, run, fn, progress)
-    return run
-
-
-def sfm_map(scene: Scene, map_dir: Path, mapper: str, progress: bool) -> tuple[float, dict | None]:
-    """SfM of the training images aligned by sim3 to their ground-truth centres; returns (seconds, alignment)."""
-    from .mapping import map_images
-
-    t0 = time.perf_counter()
-    result = map_images(scene.root, map_dir, align_to=scene.root, mapper=mapper, progress=progress)
-    return time.perf_counter() - t0, result.alignment
 
 
 # --- outputs ---------------------------------------------------------------------------------------
@@ -289,13 +197,15 @@ def run_benchmark(data: str | Path | None = None, out: str | Path = "runs/benchm
                   methods: tuple[str, ...] = METHODS, minutes: float | None = 10.0, iterations: int | None = None,
                   poses: str = "gt", models: str | Path | None = None, device: str = "auto", sfm_mapper: str = "incremental",
                   synthetic: bool = False, frames: int = 300, width: int = 640, height: int = 480, seed: int = 0,
-                  progress: bool = True) -> dict:
+                  progress: bool = True, parallel: bool = True) -> dict:
     """Run the benchmark and write its outputs into ``out``; returns the report (as in report.json).
 
     ``data`` is a dataset root or one scene; None (or ``synthetic=True``) renders the default synthetic scene.
     ``poses="sfm"`` trains both methods on an SfM map of the training images (``sfm_mapper``: incremental or
     global; no ground-truth poses used for building), aligned by sim3 to the ground-truth camera centres so
-    that scores are comparable.
+    that scores are comparable. ``parallel``: with two or more cores, build the sift map on one core
+    while sceneloc trains on the others (``sceneloc.benchmark_methods.SiftBuild``); False runs them one
+    after the other, each with all cores.
     """
     methods = tuple(methods)
     unknown = [m for m in methods if m not in METHODS]
@@ -346,25 +256,38 @@ def run_benchmark(data: str | Path | None = None, out: str | Path = "runs/benchm
                 f"methods' build time); after the sim3 alignment its training camera centres are "
                 f"{100 * err.get('median', float('nan')):.2f} cm (median) / {100 * err.get('max', float('nan')):.2f} cm "
                 "(max) from the ground truth")
+        reuse_path = models / f"{scene.name}.pt" if models is not None else None
+        trains = "sceneloc" in methods and not (reuse_path is not None and reuse_path.exists())
+        sift_dir = scene_work / "sift_map"
+        if "sift" in methods and poses == "gt":
+            shutil.rmtree(sift_dir, ignore_errors=True)  # a fresh build, so its time is measured
+        # the sift map builds on one core while sceneloc trains on the others (queries still run alone)
+        side = SiftBuild(scene, sift_dir) if (parallel and trains and "sift" in methods and poses == "gt"
+                                              and SiftBuild.possible()) else None
         runs: list[MethodRun] = []
-        for method in methods:
-            if method == "sceneloc":
-                reuse_path = models / f"{scene.name}.pt" if models is not None else None
-                if reuse_path is not None and reuse_path.exists():
+        with side or contextlib.nullcontext():
+            for method in methods:
+                if method == "sceneloc" and not trains:
                     run = run_sceneloc(scene, train_source, reuse_path, True, minutes, iterations, device, progress)
-                else:
+                elif method == "sceneloc":
                     (out / "models").mkdir(exist_ok=True)
                     run = run_sceneloc(scene, train_source, out / "models" / f"{scene.name}.pt", False, minutes,
-                                       iterations, device, progress, extra_build_s=sfm_s)
-            else:
-                if poses == "sfm":
+                                       iterations, device, progress, extra_build_s=sfm_s,
+                                       threads=side.main_threads if side else None,
+                                       before_queries=side.wait if side else None)
+                    if side:
+                        run.notes.append(f"trained with {side.main_threads} thread(s) while the sift map was built "
+                                         "on the remaining core")
+                elif poses == "sfm":
                     run = run_sift(scene, sfm_dir, True, progress, extra_build_s=sfm_s)
+                elif side:
+                    run = run_sift(scene, sift_dir, True, progress, extra_build_s=side.wait())
+                    run.notes.append("map built on one core while sceneloc trained on the other(s); build time "
+                                     "includes loading the map")
                 else:
-                    sift_dir = scene_work / "sift_map"
-                    shutil.rmtree(sift_dir, ignore_errors=True)  # a fresh build, so its time is measured
                     run = run_sift(scene, sift_dir, False, progress)
-            report["notes"] += [f"{scene.name} {method}: {n}" for n in run.notes]
-            runs.append(run)
+                report["notes"] += [f"{scene.name} {method}: {n}" for n in run.notes]
+                runs.append(run)
         errors = {}
         report["scenes"][scene.name] = {}
         gt = [f.cam_from_world for f in scene.test]
@@ -378,6 +301,10 @@ def run_benchmark(data: str | Path | None = None, out: str | Path = "runs/benchm
     for method in methods:
         report["average"][method] = average([report["scenes"][s][method] for s in report["scenes"]])
     timings["total"] = time.perf_counter() - t_start
+    import torch
+
+    env["torch_threads"] = torch.get_num_threads()  # as the queries ran (training may have set it)
+    env["parallel_build"] = bool(parallel and SiftBuild.possible())
     safe = json_safe(report)
     write_text_atomic(out / "report.json", json.dumps(safe, indent=2) + "\n")
     write_text_atomic(out / "report.md", report_markdown(report))
@@ -412,6 +339,9 @@ def add_parser(sub) -> None:
     g.add_argument("--width", type=int, default=640)
     g.add_argument("--height", type=int, default=480)
     g.add_argument("--seed", type=int, default=0)
+    p.add_argument("--serial", action="store_true",
+                   help="build the methods one after the other (default: the sift map builds on one core while "
+                        "sceneloc trains on the others)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=run)
 
@@ -424,6 +354,6 @@ def run(args) -> int:
     run_benchmark(args.data, args.out, scenes=_split(args.scenes), methods=tuple(_split(args.methods) or ()),
                            minutes=args.minutes, iterations=args.iterations, poses=args.poses, models=args.models,
                            device=args.device, sfm_mapper=args.sfm_mapper, synthetic=args.synthetic, frames=args.frames, width=args.width,
-                           height=args.height, seed=args.seed, progress=not args.quiet)
+                           height=args.height, seed=args.seed, progress=not args.quiet, parallel=not args.serial)
     print(Path(args.out, "report.md").read_text())
     return 0

@@ -19,6 +19,7 @@ import pycolmap
 from .data import Scene
 from .errors import InputError
 from .geometry import camera_center, from_rigid3d, pose_error, to_rigid3d
+from .system import cpu_threads
 
 READABLE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp", ".ppm", ".pgm")
 UNDISTORTED_MODELS = ("SIMPLE_PINHOLE", "PINHOLE")
@@ -149,7 +150,7 @@ def extract(db_path: Path, images: ImageList, model: str, params: str, single_ca
     extraction = pycolmap.FeatureExtractionOptions()
     extraction.max_image_size = int(max_image_size)
     extraction.sift.max_num_features = int(max_features)
-    extraction.num_threads = os.cpu_count() or 1
+    extraction.num_threads = cpu_threads()
     mode = pycolmap.CameraMode.SINGLE if single_camera else pycolmap.CameraMode.PER_IMAGE
     status(f"[1/4] SIFT features of {len(images.names)} images (max size {max_image_size} px) ...")
     t = time.perf_counter()
@@ -211,7 +212,7 @@ def build_vocab_tree(db_path: Path, tree_path: Path, max_descriptors: int = 30_0
     options.num_visual_words = words
     options.num_iterations = 20
     options.num_rounds = 1
-    options.num_threads = os.cpu_count() or 1
+    options.num_threads = cpu_threads()
     status(f"      building a vocabulary tree: {words} words from {len(all_desc)} descriptors ...")
     index = pycolmap.VisualIndex.create(128, 64)
     index.build(options, pycolmap.FeatureDescriptorsFloat(pycolmap.FeatureExtractorType.SIFT,
@@ -226,7 +227,7 @@ def match(db_path: Path, matcher: str, n_images: int, tree_path: Path,
           known: dict[str, np.ndarray] | None = None) -> tuple[str, float]:
     """Match features into the database; returns (what ran, seconds). Pairs matched before are skipped."""
     options = pycolmap.FeatureMatchingOptions()
-    options.num_threads = os.cpu_count() or 1
+    options.num_threads = cpu_threads()
     t = time.perf_counter()
     if matcher in ("vocabtree", "sequential") and not tree_path.exists():
         if not build_vocab_tree(db_path, tree_path):
@@ -286,7 +287,7 @@ def database_counts(db_path: Path) -> dict:
 
 def _incremental_options(fixed_intrinsics: bool, relaxed: bool) -> pycolmap.IncrementalPipelineOptions:
     options = pycolmap.IncrementalPipelineOptions()
-    options.num_threads = os.cpu_count() or 1
+    options.num_threads = cpu_threads()
     options.random_seed = 0
     if fixed_intrinsics:  # known K (a scene's, or --intrinsics): keep it
         options.ba_refine_focal_length = False
@@ -327,7 +328,7 @@ def run_mapper(db_path: Path, image_root: Path, work: Path, mapper: str, n_image
         else:
             status(f"[3/4] global mapping (GLOMAP) of {n_images} images ...")
             options = pycolmap.GlobalPipelineOptions()
-            options.num_threads = os.cpu_count() or 1
+            options.num_threads = cpu_threads()
             options.random_seed = 0
             models = pycolmap.global_mapping(db_path, image_root, out, options)
         sizes = sorted((m.num_reg_images() for m in models.values()), reverse=True)
@@ -372,7 +373,7 @@ def triangulate(db_path: Path, image_root: Path, work: Path, cam_from_world_by_n
     """Points from known poses and intrinsics; neither is refined."""
     status(f"[3/4] triangulating points from {len(cam_from_world_by_name)} known poses ...")
     options = pycolmap.IncrementalPipelineOptions()
-    options.num_threads = os.cpu_count() or 1
+    options.num_threads = cpu_threads()
     work.mkdir(parents=True, exist_ok=True)
     return pycolmap.triangulate_points(known_poses_model(db_path, cam_from_world_by_name), db_path, image_root,
                                        work, clear_points=True, options=options, refine_intrinsics=False)

@@ -23,6 +23,7 @@ from tqdm import tqdm
 from .data import write_matrix
 from .errors import InputError
 from .geometry import intrinsics_matrix, invert_rigid, look_at
+from .system import cpu_threads
 
 GENERATOR_VERSION = 1
 TEXEL_M = 0.004  # texture resolution: about 2 px per texel at 1 m for a 640x480, f=525 camera
@@ -310,13 +311,50 @@ def _write_frame(folder: Path, idx: int, rgb: np.ndarray, depth: np.ndarray, wor
     write_matrix(Path(f"{stem}.pose.txt"), world_from_cam)
 
 
+_WORKER_ROOM: dict = {}
+
+
+def _worker_init(seed: int, room_size) -> None:
+    _WORKER_ROOM["room"] = make_room(seed) if room_size is None else make_room(seed, room_size)
+
+
+def _worker_render(task) -> list[tuple[np.ndarray, np.ndarray]]:
+    K, width, height, poses = task
+    return [render(_WORKER_ROOM["room"], K, invert_rigid(p), width, height) for p in poses]
+
+
+def _rendered(room: Room, seed: int, room_size, K: np.ndarray, width: int, height: int,
+              seq_poses: list[list[np.ndarray]], workers: int):
+    """Yield (sequence, frame, rgb, depth) in order; ``workers`` > 1 renders chunks in that many processes
+    (ray casting is single-threaded; each process builds the same seeded room)."""
+    if workers <= 1:
+        for s, poses in enumerate(seq_poses):
+            for i, world_from_cam in enumerate(poses):
+                yield (s, i, *render(room, K, invert_rigid(world_from_cam), width, height))
+        return
+    import multiprocessing as mp
+
+    chunk = 25
+    tasks, keys = [], []
+    for s, poses in enumerate(seq_poses):
+        for i0 in range(0, len(poses), chunk):
+            tasks.append((K, width, height, poses[i0:i0 + chunk]))
+            keys.append((s, i0))
+    with mp.get_context("spawn").Pool(workers, initializer=_worker_init, initargs=(seed, room_size)) as pool:
+        for (s, i0), frames in zip(keys, pool.imap(_worker_render, tasks)):
+            for j, (rgb, depth) in enumerate(frames):
+                yield s, i0 + j, rgb, depth
+
+
 def synth_scene(out: str | Path, frames: int = 300, train_seqs: int = 2, test_seqs: int = 1, width: int = 640,
                 height: int = 480, seed: int = 0, nuisance: bool = False, focal: float | None = None,
-                overwrite: bool = False, progress: bool = True, room_size: tuple[float, float, float] | None = None) -> Path:
+                overwrite: bool = False, progress: bool = True, room_size: tuple[float, float, float] | None = None,
+                workers: int | None = None) -> Path:
     """Render a synthetic scene into ``out`` in the 7-Scenes layout (plus intrinsics files).
 
     The scene is written to a temporary folder beside ``out`` and renamed at the end, so an interrupted
-    run leaves no half-written scene. Returns the scene folder.
+    run leaves no half-written scene. ``workers`` processes render in parallel (default: one per core for
+    scenes of 200 frames or more, else 1); the result is the same either way. Returns the scene folder.
     """
     out = Path(out)
     if frames < 1 or train_seqs < 0 or test_seqs < 0 or train_seqs + test_seqs < 1:
@@ -332,19 +370,19 @@ def synth_scene(out: str | Path, frames: int = 300, train_seqs: int = 2, test_se
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
     try:
         seqs = train_seqs + test_seqs
-        bar = tqdm(total=frames * seqs, desc="synth: rendering", unit="frame", disable=not progress)
+        if workers is None:
+            workers = cpu_threads() if frames * seqs >= 200 else 1
+        seq_poses = [make_trajectory(seed * 1000 + s + 1, frames, room) for s in range(seqs)]
+        rngs = [np.random.default_rng(seed * 1000 + 500 + s) for s in range(seqs)]
+        gains = [1.0 + 0.2 * _smooth(rng, np.linspace(0, 1, frames)) for rng in rngs]
         for s in range(seqs):
-            folder = tmp / f"seq-{s + 1:02d}"
-            folder.mkdir()
-            poses = make_trajectory(seed * 1000 + s + 1, frames, room)
-            rng = np.random.default_rng(seed * 1000 + 500 + s)
-            gain = 1.0 + 0.2 * _smooth(rng, np.linspace(0, 1, frames))
-            for i, world_from_cam in enumerate(poses):
-                rgb, depth = render(room, K, invert_rigid(world_from_cam), width, height)
-                if nuisance and s >= train_seqs:
-                    rgb = add_nuisance(rng, rgb, gain[i])
-                _write_frame(folder, i, rgb, depth, world_from_cam)
-                bar.update()
+            (tmp / f"seq-{s + 1:02d}").mkdir()
+        bar = tqdm(total=frames * seqs, desc="synth: rendering", unit="frame", disable=not progress)
+        for s, i, rgb, depth in _rendered(room, seed, room_size, K, width, height, seq_poses, min(workers, frames * seqs)):
+            if nuisance and s >= train_seqs:  # in frame order, so the noise is the same whatever the workers
+                rgb = add_nuisance(rngs[s], rgb, gains[s][i])
+            _write_frame(tmp / f"seq-{s + 1:02d}", i, rgb, depth, seq_poses[s][i])
+            bar.update()
         bar.close()
         for fname, ids in (("TrainSplit.txt", range(train_seqs)), ("TestSplit.txt", range(train_seqs, seqs))):
             if len(ids):

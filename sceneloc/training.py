@@ -52,6 +52,7 @@ class TrainConfig:
     head_hidden: int = 256  # width of the head's 1x1 convolutions
     head_lr: float = 3e-3
     buffer_passes: int = 2  # copies of every view in the buffer (the first unaugmented)
+    freeze_layers: int = 0  # finetune: first encoder layers kept frozen end to end (cheaper backward pass)
     checkpoint_minutes: float = 2.0
     threads: int | None = None  # torch CPU threads (default: torch's; 1 is far faster on a busy machine)
     seed: int = 0
@@ -257,8 +258,11 @@ def _run_phase(phase: int, net: SceneCoordNet, ctx: dict, state: dict, budget_s,
     cfg, ts, dev, px = ctx["cfg"], ctx["ts"], ctx["dev"], ctx["px"]
     rng = np.random.default_rng(cfg.seed + 7919 * phase + state["phase_step"])
     if phase == 0:
-        params, lr0 = list(net.parameters()), cfg.lr
         net.train()
+        if cfg.encoder in FROM_PRETRAINED:
+            for prm in net.encoder.layers[: cfg.freeze_layers].parameters():
+                prm.requires_grad_(False)
+        params, lr0 = [prm for prm in net.parameters() if prm.requires_grad], cfg.lr
     else:
         t0 = time.monotonic()
         buf = build_buffer(net.encoder, ts, dev, passes=cfg.buffer_passes, seed=cfg.seed, progress=progress)

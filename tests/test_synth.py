@@ -60,3 +60,15 @@ def test_seed_is_deterministic(tmp_path):
     ia = cv2.imread(str(a / "seq-01" / "frame-000001.color.png"))
     ib = cv2.imread(str(b / "seq-01" / "frame-000001.color.png"))
     assert np.array_equal(ia, ib)
+
+
+def test_parallel_rendering_gives_the_same_scene(tmp_path):
+    from sceneloc.synth import synth_scene
+
+    kw = dict(frames=30, train_seqs=1, test_seqs=1, width=48, height=32, seed=3, nuisance=True, progress=False)
+    a = synth_scene(tmp_path / "a", workers=1, **kw)
+    b = synth_scene(tmp_path / "b", workers=2, **kw)  # two processes, chunks of 25 frames
+    for name in ("seq-01/frame-000027.color.png", "seq-02/frame-000003.color.png", "seq-02/frame-000029.depth.png"):
+        ia, ib = (cv2.imread(str(p / name), cv2.IMREAD_UNCHANGED) for p in (a, b))
+        assert ia is not None and ia.any() and np.array_equal(ia, ib), name
+    assert (a / "seq-02/frame-000029.pose.txt").read_text() == (b / "seq-02/frame-000029.pose.txt").read_text()
