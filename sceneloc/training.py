@@ -5,6 +5,9 @@ ACE: batches from one view barely move a per-scene network); each crop is a rand
 warp of a training image, and every output cell keeps the source pixel it stands for, so the losses use the
 source camera and pose unchanged. Head only: the encoder is frozen and the head trains on a shuffled buffer of
 its features from all views (``sceneloc/buffer.py``), which is several times more steps per CPU-minute.
+With the pretrained encoder (``finetune``), an optional first head-only phase on the pretrained features
+(``head_warmup``) gives the end-to-end phase a head that already points the right way (linear probe, then
+fine-tune).
 """
 from __future__ import annotations
 
@@ -48,6 +51,7 @@ class TrainConfig:
     prior_depth_m: float | None = None  # poses-only warm start: a point this far along each ray
     encoder: str = "finetune"  # finetune | pretrained | scratch | random (sceneloc/encoders.py)
     head_fraction: float = 0.5  # share of the budget for head-only training (scratch; frozen encoders: all of it)
+    head_warmup: float = 0.0  # finetune: share for the head alone on the pretrained features first (linear probe)
     head_batch: int = 4096  # buffer cells per head step, drawn from all views
     head_hidden: int = 256  # width of the head's 1x1 convolutions
     head_lr: float = 3e-3
@@ -176,7 +180,8 @@ def train(scene: str | Path, model_path: str | Path, minutes: float | None = 10.
     """Train a model for one scene and write it to ``model_path`` (atomically).
 
     ``scene`` is a 7-Scenes-format scene (its training split) or a ``sceneloc map`` output folder.
-    Two phases share the budget (``minutes`` and/or ``iterations``, whichever ends first): the whole network
+    Phases share the budget (``minutes`` and/or ``iterations``, whichever ends first): for ``finetune``
+    optionally the head alone on the pretrained features (``head_warmup`` of the budget), the whole network
     end to end on crops from many views, then (``head_fraction`` of the budget) the head alone on a shuffled
     buffer of frozen encoder features from all views. Each phase's schedule (learning rate, threshold)
     follows its share, so the model at the end is the one to keep. A checkpoint is written every
@@ -191,6 +196,9 @@ def train(scene: str | Path, model_path: str | Path, minutes: float | None = 10.
         cfg.head_fraction = 1.0
     elif not 0.0 <= cfg.head_fraction < 1.0:
         raise InputError(f"train: head_fraction must be in [0, 1), got {cfg.head_fraction}")
+    warmup = cfg.head_warmup if cfg.encoder in FROM_PRETRAINED and cfg.encoder not in FROZEN else 0.0
+    if not (0.0 <= warmup and warmup + cfg.head_fraction < 1.0) and cfg.encoder not in FROZEN:
+        raise InputError(f"train: head_warmup + head_fraction must be below 1, got {warmup} + {cfg.head_fraction}")
     model_path = Path(model_path)
     dev = pick_device(device)
     torch.manual_seed(cfg.seed)
@@ -213,21 +221,26 @@ def train(scene: str | Path, model_path: str | Path, minutes: float | None = 10.
     elif cfg.encoder == "random":
         fit_batchnorm(net.encoder, ts.images, torch.device("cpu"), seed=cfg.seed)
     net.to(dev).to(memory_format=torch.channels_last)
-    state = {"phase": 0, "step": 0, "elapsed": 0.0, "tau_start": None, "phase_step": 0, "phase_elapsed": 0.0}
+    # head warm-up on the pretrained features (finetune only), end to end, then the head on the tuned features
+    kinds = ("head", "e2e", "head")
+    shares = (warmup, 1.0 - cfg.head_fraction - warmup, cfg.head_fraction)
+    state = {"phase": 0, "step": 0, "elapsed": 0.0, "tau_start": None, "phase_step": 0, "phase_elapsed": 0.0,
+             "phases": list(kinds)}
     ckpt = checkpoint_path(model_path)
     saved = None
     if resume:
         if not ckpt.exists():
             raise InputError(f"{ckpt}: no checkpoint to resume from")
         saved = torch.load(ckpt, map_location="cpu", weights_only=True)
+        if saved.get("state", {}).get("phases") != list(kinds):
+            raise InputError(f"{ckpt}: a checkpoint of an older sceneloc version; train again without --resume")
         net.load_state_dict(saved["net"])
         state = saved["state"]
     W, H = ts.images[0].shape[1], ts.images[0].shape[0]
     ctx = {"ts": ts, "tens": ts.camera_tensors(dev), "cfg": cfg, "px": W / 640.0, "dev": dev,
            "prior_depth": cfg.prior_depth_m or ts.typical_depth()}
-    shares = (1.0 - cfg.head_fraction, cfg.head_fraction)
     recent: dict = {"loss": [], "inl": []}
-    for phase in (0, 1):
+    for phase in range(len(kinds)):
         if phase < state["phase"] or shares[phase] == 0:
             continue
         if phase > state["phase"]:
@@ -235,12 +248,12 @@ def train(scene: str | Path, model_path: str | Path, minutes: float | None = 10.
             saved = None
         budget_s = cfg.minutes * 60 * shares[phase] if cfg.minutes is not None else None
         its = max(1, round(cfg.iterations * shares[phase])) if cfg.iterations is not None else None
-        _run_phase(phase, net, ctx, state, budget_s, its, ckpt, saved, recent, progress)
+        _run_phase(kinds[phase], phase, net, ctx, state, budget_s, its, ckpt, saved, recent, progress)
     meta = {"arch": arch, "sceneloc_version": __version__, "scene": str(Path(scene).resolve()),
             "train_size": [W, H], "K": ts.reference_K().tolist(), "center": center.tolist(), "scale": scale,
             "supervision": ts.supervision,
             "training": {"iterations": state["step"], "seconds": round(state["elapsed"], 1), "batch": cfg.batch,
-                         "crop": cfg.crop, "head_fraction": cfg.head_fraction, "head_batch": cfg.head_batch,
+                         "crop": cfg.crop, "head_fraction": cfg.head_fraction, "head_warmup": warmup, "head_batch": cfg.head_batch,
                          "frames": len(ts.images), "final_loss": float(np.mean(recent["loss"])),
                          "inlier_fraction_10px": float(np.mean(recent["inl"])), "device": str(dev), "seed": cfg.seed}}
     nbytes = save_model(model_path, net.eval(), meta)
@@ -250,14 +263,14 @@ def train(scene: str | Path, model_path: str | Path, minutes: float | None = 10.
                        bytes=nbytes, supervision=ts.supervision)
 
 
-def _run_phase(phase: int, net: SceneCoordNet, ctx: dict, state: dict, budget_s, its, ckpt: Path, saved,
+def _run_phase(kind: str, phase: int, net: SceneCoordNet, ctx: dict, state: dict, budget_s, its, ckpt: Path, saved,
                recent: dict, progress: bool) -> None:
-    """One phase: 0 = end to end on crops, 1 = head only on the feature buffer."""
+    """One phase: ``kind`` "e2e" = end to end on crops, "head" = head only on the feature buffer."""
     from .buffer import build_buffer, head_flat
 
     cfg, ts, dev, px = ctx["cfg"], ctx["ts"], ctx["dev"], ctx["px"]
     rng = np.random.default_rng(cfg.seed + 7919 * phase + state["phase_step"])
-    if phase == 0:
+    if kind == "e2e":
         net.train()
         if cfg.encoder in FROM_PRETRAINED:
             for prm in net.encoder.layers[: cfg.freeze_layers].parameters():
@@ -285,7 +298,7 @@ def _run_phase(phase: int, net: SceneCoordNet, ctx: dict, state: dict, budget_s,
     def save_ckpt():
         _atomic_torch_save({"net": net.state_dict(), "opt": opt.state_dict(), "state": state}, ckpt)
 
-    desc = "train: end to end" if phase == 0 else "train: head on buffer"
+    desc = "train: end to end" if kind == "e2e" else ("train: head warm-up" if phase == 0 else "train: head on buffer")
     bar = tqdm(total=1000, desc=desc, disable=not progress, dynamic_ncols=True,
                bar_format="{l_bar}{bar}| {percentage:3.0f}% [{elapsed}<{remaining}{postfix}]")
     last_ckpt = t_prev = time.monotonic()
@@ -295,7 +308,7 @@ def _run_phase(phase: int, net: SceneCoordNet, ctx: dict, state: dict, budget_s,
             lr = lr0 * min(1.0, p / 0.03 + 0.05) * (0.5 * (1 + math.cos(math.pi * p)) * 0.98 + 0.02)
             for gparam in opt.param_groups:
                 gparam["lr"] = lr
-            if phase == 0:
+            if kind == "e2e":
                 imgs, frame, uv, target, depth, valid = make_batch(ts, rng, cfg.batch, cfg.crop)
                 x = torch.from_numpy(imgs)[:, None].to(dev).contiguous(memory_format=torch.channels_last)
                 with autocast(dev):
