@@ -202,3 +202,28 @@ def test_map_folder_targets_and_tracks_agree_with_geometry(tiny_scene, tmp_path)
     assert np.median(errs) < 1.0
     r = training.train(tmp_path / "map", tmp_path / "m.pt", minutes=None, iterations=10, **FAST)
     assert r.supervision == "sfm" and r.model_path.exists()
+
+
+def test_head_warmup_runs_head_then_end_to_end_then_head(tiny_scene, tmp_path, monkeypatch):
+    from sceneloc import buffer
+
+    calls = {"batch": 0, "buffer": 0}
+    real_batch, real_buffer = training.make_batch, buffer.build_buffer
+
+    def count_batch(*a, **k):
+        calls["batch"] += 1
+        return real_batch(*a, **k)
+
+    def count_buffer(*a, **k):
+        calls["buffer"] += 1
+        return real_buffer(*a, **k)
+
+    monkeypatch.setattr(training, "make_batch", count_batch)
+    monkeypatch.setattr(buffer, "build_buffer", count_buffer)
+    r = training.train(tiny_scene, tmp_path / "m.pt", minutes=None, iterations=30, supervision="depth",
+                       head_warmup=0.3, head_fraction=0.3, buffer_passes=1, **FAST)
+    # 30 iterations: 9 head steps on the pretrained features, 12 end to end, 9 on the tuned features
+    assert r.iterations == 30 and calls == {"batch": 12, "buffer": 2}
+    assert read_model_payload(r.model_path)["meta"]["training"]["head_warmup"] == 0.3
+    with pytest.raises(InputError, match="head_warmup"):
+        training.train(tiny_scene, tmp_path / "x.pt", iterations=5, head_warmup=0.6, head_fraction=0.5, **FAST)
