@@ -51,7 +51,9 @@ class TrainConfig:
     prior_depth_m: float | None = None  # poses-only warm start: a point this far along each ray
     encoder: str = "finetune"  # finetune | pretrained | scratch | random (sceneloc/encoders.py)
     head_fraction: float = 0.5  # share of the budget for head-only training (scratch; frozen encoders: all of it)
-    head_warmup: float = 0.0  # finetune: share for the head alone on the pretrained features first (linear probe)
+    # finetune: share for the head alone on the pretrained features first (linear probe, then fine-tune). At 5
+    # minutes on the default room 0.1 measured 92.7% and 94.7% (seeds 0, 1) within 5cm/5deg, 0.2 90.7%, 0 88.7%
+    head_warmup: float = 0.1
     head_batch: int = 4096  # buffer cells per head step, drawn from all views
     head_hidden: int = 256  # width of the head's 1x1 convolutions
     head_lr: float = 3e-3
@@ -374,6 +376,9 @@ def add_parser(sub) -> None:
     p.add_argument("--head-fraction", type=float, default=0.5,
                    help="with --encoder scratch: share of the budget for training the head alone on a buffer "
                         "of frozen encoder features")
+    p.add_argument("--head-warmup", type=float, default=0.1,
+                   help="with --encoder finetune: share of the budget for training the head alone on the "
+                        "pretrained features before training end to end")
     p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
     p.add_argument("--threads", type=int, default=None,
                    help="torch CPU threads (default: all cores; on a machine busy with other work 1 is much faster)")
@@ -386,7 +391,8 @@ def run(args) -> int:
     minutes = 10.0 if args.minutes is None and args.iterations is None else args.minutes
     r = train(args.scene, args.model, minutes=minutes, iterations=args.iterations, supervision=args.supervision,
               device=args.device, resume=args.resume, seed=args.seed, batch=args.batch, crop=args.crop, scale=args.scale,
-              head_fraction=args.head_fraction, threads=args.threads, encoder=args.encoder)
+              head_fraction=args.head_fraction, head_warmup=args.head_warmup, threads=args.threads,
+              encoder=args.encoder)
     print(f"wrote {r.model_path} ({r.bytes / 1e6:.1f} MB): {r.iterations} iterations in {r.seconds:.0f} s, "
           f"supervision {r.supervision}, {r.inlier_fraction:.0%} of cells within 10 px at the end")
     return 0

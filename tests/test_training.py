@@ -96,11 +96,11 @@ def test_interrupt_then_resume(tiny_scene, tmp_path, monkeypatch):
 
     monkeypatch.setattr(training, "make_batch", flaky)
     with pytest.raises(KeyboardInterrupt):
-        training.train(tiny_scene, model, minutes=None, iterations=20, supervision="depth", head_fraction=0, **FAST)
+        training.train(tiny_scene, model, minutes=None, iterations=20, supervision="depth", head_fraction=0, head_warmup=0, **FAST)
     ckpt = training.checkpoint_path(model)
     assert ckpt.exists() and not model.exists()
     assert torch.load(ckpt, weights_only=True)["state"]["step"] == 12
-    r = training.train(tiny_scene, model, minutes=None, iterations=20, supervision="depth", head_fraction=0,
+    r = training.train(tiny_scene, model, minutes=None, iterations=20, supervision="depth", head_fraction=0, head_warmup=0,
                        resume=True, **FAST)
     assert r.iterations == 20 and model.exists() and not ckpt.exists()
 
