@@ -52,7 +52,9 @@ class TrainConfig:
     encoder: str = "finetune"  # finetune | pretrained | scratch | random (sceneloc/encoders.py)
     head_fraction: float = 0.5  # share of the budget for head-only training (scratch; frozen encoders: all of it)
     # finetune: share for the head alone on the pretrained features first (linear probe, then fine-tune). At 5
-    # minutes on the default room 0.1 measured 92.7% and 94.7% (seeds 0, 1) within 5cm/5deg, 0.2 90.7%, 0 88.7%
+    # minutes on the default room 0.1 measured 92.7% and 94.7% (seeds 0, 1) within 5cm/5deg, 0.2 90.7%, 0 88.7%.
+    # Not with --supervision none: there the warm-up head only learns the constant-depth prior, and at 10 minutes
+    # poses only measured 76.7% with it, 83.3% without
     head_warmup: float = 0.1
     head_batch: int = 4096  # buffer cells per head step, drawn from all views
     head_hidden: int = 256  # width of the head's 1x1 convolutions
@@ -225,6 +227,8 @@ def train(scene: str | Path, model_path: str | Path, minutes: float | None = 10.
     net.to(dev).to(memory_format=torch.channels_last)
     # head warm-up on the pretrained features (finetune only), end to end, then the head on the tuned features
     kinds = ("head", "e2e", "head")
+    if ts.supervision == "none":
+        warmup = 0.0
     shares = (warmup, 1.0 - cfg.head_fraction - warmup, cfg.head_fraction)
     state = {"phase": 0, "step": 0, "elapsed": 0.0, "tau_start": None, "phase_step": 0, "phase_elapsed": 0.0,
              "phases": list(kinds)}
@@ -377,8 +381,8 @@ def add_parser(sub) -> None:
                    help="with --encoder scratch: share of the budget for training the head alone on a buffer "
                         "of frozen encoder features")
     p.add_argument("--head-warmup", type=float, default=0.1,
-                   help="with --encoder finetune: share of the budget for training the head alone on the "
-                        "pretrained features before training end to end")
+                   help="with --encoder finetune and depth or SfM targets: share of the budget for training the "
+                        "head alone on the pretrained features before training end to end")
     p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
     p.add_argument("--threads", type=int, default=None,
                    help="torch CPU threads (default: all cores; on a machine busy with other work 1 is much faster)")

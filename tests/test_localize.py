@@ -15,7 +15,8 @@ import sceneloc
 from sceneloc.cli import main as cli_main
 from sceneloc.data import load_scene
 from sceneloc.geometry import backproject_depth, make_rigid, matrix_from_quat_wxyz, pose_error
-from sceneloc.localize import Localizer, exif_focal_px, gather_queries, read_image
+from sceneloc.localize import Localizer
+from sceneloc.queries import exif_focal_px, gather_queries, read_image
 from sceneloc.model import OUTPUT_STRIDE, SceneCoordNet, save_model, to_network_input
 
 
