@@ -60,7 +60,9 @@ class TrainConfig:
     head_hidden: int = 256  # width of the head's 1x1 convolutions
     head_lr: float = 3e-3
     buffer_passes: int = 2  # copies of every view in the buffer (the first unaugmented)
-    freeze_layers: int = 0  # finetune: first encoder layers kept frozen end to end (cheaper backward pass)
+    # finetune: first encoder layers kept frozen end to end. 4 layers make a step 18% cheaper, but at 5 minutes
+    # measured 82.7% within 5cm/5deg against 88.7% for 0 (the early layers need tuning too)
+    freeze_layers: int = 0
     checkpoint_minutes: float = 2.0
     threads: int | None = None  # torch CPU threads (default: torch's; 1 is far faster on a busy machine)
     seed: int = 0
