@@ -27,7 +27,8 @@ DEFAULT_MIN_INLIERS = 20
 # Cauchy loss scale of the last refinement, as a fraction of the inlier threshold. Plain least squares lets the
 # inliers far from the pose pull as hard as the good ones; on network predictions (150 frames of the default
 # synthetic scene, 20 px threshold) the Cauchy step raised 5cm/5deg from 93.3% to 96.0% (10-minute model) and
-# from 80.7% to 86.7% (5-minute model) at about 3 ms per query; scales 0.1-0.4 of the threshold did equally well.
+# from 80.7% to 86.7% (5-minute model) at about 5 ms per query (tools/bench_refine.py); scales 0.1-0.5 of the
+# threshold did about as well.
 ROBUST_SCALE = 0.25
 DEFAULT_MIN_SPREAD = 0.02  # inlier points must spread over at least 2% of their depth (second principal axis)
 FLAG_NAMES = {
