@@ -234,6 +234,7 @@ def run_benchmark(data: str | Path | None = None, out: str | Path = "runs/benchm
         "minutes": minutes, "iterations": iterations, "models": str(models) if models else None, "device": device,
         "sfm_mapper": sfm_mapper if poses == "sfm" else None},
         "scenes": {}, "average": {}, "environment": env, "notes": [], "plots": [], "timings_s": timings}
+    parallel_used = False
     for path in scene_paths:
         t_scene = time.perf_counter()
         scene = load_scene(path)
@@ -264,6 +265,7 @@ def run_benchmark(data: str | Path | None = None, out: str | Path = "runs/benchm
         # the sift map builds on one core while sceneloc trains on the others (queries still run alone)
         side = SiftBuild(scene, sift_dir) if (parallel and trains and "sift" in methods and poses == "gt"
                                               and SiftBuild.possible()) else None
+        parallel_used = parallel_used or side is not None
         runs: list[MethodRun] = []
         with side or contextlib.nullcontext():
             for method in methods:
@@ -304,7 +306,7 @@ def run_benchmark(data: str | Path | None = None, out: str | Path = "runs/benchm
     import torch
 
     env["torch_threads"] = torch.get_num_threads()  # as the queries ran (training may have set it)
-    env["parallel_build"] = bool(parallel and SiftBuild.possible())
+    env["parallel_build"] = parallel_used
     safe = json_safe(report)
     write_text_atomic(out / "report.json", json.dumps(safe, indent=2) + "\n")
     write_text_atomic(out / "report.md", report_markdown(report))

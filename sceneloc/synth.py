@@ -314,8 +314,12 @@ def _write_frame(folder: Path, idx: int, rgb: np.ndarray, depth: np.ndarray, wor
 _WORKER_ROOM: dict = {}
 
 
+def _make_room(seed: int, room_size) -> Room:
+    return make_room(seed) if room_size is None else make_room(seed, room_size)
+
+
 def _worker_init(seed: int, room_size) -> None:
-    _WORKER_ROOM["room"] = make_room(seed) if room_size is None else make_room(seed, room_size)
+    _WORKER_ROOM["room"] = _make_room(seed, room_size)
 
 
 def _worker_render(task) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -365,7 +369,7 @@ def synth_scene(out: str | Path, frames: int = 300, train_seqs: int = 2, test_se
         raise InputError(f"{out}: folder exists and is not empty (pass --overwrite to replace it)")
     f = focal if focal else 525.0 * width / 640.0
     K = intrinsics_matrix(f, f, width / 2, height / 2)
-    room = make_room(seed) if room_size is None else make_room(seed, room_size)
+    room = _make_room(seed, room_size)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
     try:

@@ -60,9 +60,6 @@ class TrainConfig:
     head_hidden: int = 256  # width of the head's 1x1 convolutions
     head_lr: float = 3e-3
     buffer_passes: int = 2  # copies of every view in the buffer (the first unaugmented)
-    # finetune: first encoder layers kept frozen end to end. 4 layers make a step 18% cheaper, but at 5 minutes
-    # measured 82.7% within 5cm/5deg against 88.7% for 0 (the early layers need tuning too)
-    freeze_layers: int = 0
     checkpoint_minutes: float = 2.0
     threads: int | None = None  # torch CPU threads (default: torch's; 1 is far faster on a busy machine)
     seed: int = 0
@@ -279,11 +276,8 @@ def _run_phase(kind: str, phase: int, net: SceneCoordNet, ctx: dict, state: dict
     cfg, ts, dev, px = ctx["cfg"], ctx["ts"], ctx["dev"], ctx["px"]
     rng = np.random.default_rng(cfg.seed + 7919 * phase + state["phase_step"])
     if kind == "e2e":
+        params, lr0 = list(net.parameters()), cfg.lr
         net.train()
-        if cfg.encoder in FROM_PRETRAINED:
-            for prm in net.encoder.layers[: cfg.freeze_layers].parameters():
-                prm.requires_grad_(False)
-        params, lr0 = [prm for prm in net.parameters() if prm.requires_grad], cfg.lr
     else:
         t0 = time.monotonic()
         buf = build_buffer(net.encoder, ts, dev, passes=cfg.buffer_passes, seed=cfg.seed, progress=progress)

@@ -35,8 +35,9 @@ from sceneloc.training import train
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
 
 
-def reference_in_train_frame(full, part) -> dict[str, np.ndarray]:
-    """Every registered image of map ``full`` as cam_from_world in the frame of map ``part`` (sim3 on shared cameras)."""
+def reference_in_train_frame(full, part) -> tuple[dict[str, np.ndarray], float]:
+    """Every registered image of map ``full`` as cam_from_world in the frame of map ``part`` (sim3 on shared
+    cameras), and the RMS distance of the shared camera centres after the alignment."""
     reg_full = {im.name: im for im in full.images if im.registered}
     reg_part = {im.name: im for im in part.images if im.registered}
     shared = sorted(set(reg_full) & set(reg_part))
@@ -54,8 +55,7 @@ def reference_in_train_frame(full, part) -> dict[str, np.ndarray]:
         T[:3, :3], T[:3, 3] = rot, -rot @ c
         out[name] = T
     resid = np.linalg.norm((s * (R @ src.T).T + t) - tgt, axis=1)
-    out["_alignment_rms"] = float(np.sqrt(np.mean(resid ** 2)))
-    return out
+    return out, float(np.sqrt(np.mean(resid ** 2)))
 
 
 def main() -> None:
@@ -85,13 +85,13 @@ def main() -> None:
         map_images(train_dir, out / "map_train", mapper="global")
     map_s = time.time() - t0
     full, part = load_map(out / "map_all"), load_map(out / "map_train")
-    ref = reference_in_train_frame(full, part)
+    ref, alignment_rms = reference_in_train_frame(full, part)
     centres = np.array([camera_center(im.cam_from_world) for im in part.images if im.registered])
     spread = float(np.sqrt(np.mean(np.sum((centres - centres.mean(0)) ** 2, 1))))
     full_by_name = {im.name: im for im in full.images}
     queries = [(n, full_by_name[n]) for n in test if n in full_by_name and full_by_name[n].registered]
     print(f"{len(names)} images: {len(train_names)} train, {len(test)} test ({len(queries)} with a reference pose); "
-          f"maps in {map_s:.0f} s; alignment RMS {ref['_alignment_rms'] / spread:.2%} of the camera spread", flush=True)
+          f"maps in {map_s:.0f} s; alignment RMS {alignment_rms / spread:.2%} of the camera spread", flush=True)
 
     def score(poses: list[np.ndarray | None]) -> dict:
         errs = [pose_error(p, ref[n]) if p is not None else (np.inf, np.inf) for p, (n, _) in zip(poses, queries)]
@@ -118,7 +118,7 @@ def main() -> None:
     print("sift", rows["sift"], flush=True)
     (out / "bench_real.json").write_text(json.dumps(json_safe(
         {"images": args.images, "train": train_names, "test": [n for n, _ in queries], "minutes": args.minutes,
-         "camera_spread": spread, "alignment_rms_rel": ref["_alignment_rms"] / spread, "rows": rows}), indent=2))
+         "camera_spread": spread, "alignment_rms_rel": alignment_rms / spread, "rows": rows}), indent=2))
     lines = ["| method | localized | median t (% of camera spread) | median r (deg) |", "|---|---|---|---|"]
     for k, v in rows.items():
         lines.append(f"| {k} | {v['localized']}/{v['test']} | {100 * v['median_t_rel']:.1f} | {v['median_r_deg']:.2f} |")
