@@ -262,7 +262,14 @@ def test_benchmark_with_sfm_poses(sift_scene, tmp_path):
                            progress=False)
     entry = report["scenes"]["room"]["sift"]
     assert report["config"]["poses"] == "sfm" and any("sim3" in n for n in report["notes"])
-    # SfM of 32 sparse views varies from run to run (global mapper, threads); a wrong alignment would give 0
-    assert entry["frames"] == 16 and entry["acc_10cm_10deg"] >= 0.5, entry
-    assert (tmp_path / "run" / "work" / "room" / "sfm_map" / "map.json").exists()
+    map_json = tmp_path / "run" / "work" / "room" / "sfm_map" / "map.json"
+    alignment = json.loads(map_json.read_text())["alignment"]
+    # SfM of 32 sparse views varies from run to run (GLOMAP with threads: in about 1 run in 8 half the cameras
+    # end up ~40 cm off). Query errors are then bounded by the map's own error after the sim3, not by a fixed
+    # figure; a missing or wrong alignment (scale ~0.2, other frame) gives errors of metres either way.
+    map_err_m = alignment["center_error_m"]["median"]
+    assert entry["frames"] == 16 and entry["localized"] >= 12, entry
+    assert entry["median_t_m"] < 2 * map_err_m + 0.05, (entry, map_err_m)
+    if alignment["inliers"] >= 0.9 * alignment["matched_images"]:  # a good map: most queries within 10 cm
+        assert entry["acc_10cm_10deg"] >= 0.5, entry
     assert not (tmp_path / "run" / "work" / "room" / "sift_map").exists(), "the sfm map is the baseline's map"
