@@ -6,7 +6,9 @@ predicts coordinates relative to the scene's centre and scale, which are stored 
 """
 from __future__ import annotations
 
+import functools
 import io
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -107,10 +109,32 @@ def pick_device(device: str = "auto") -> torch.device:
     return torch.device(device)
 
 
+@functools.lru_cache(maxsize=1)
+def cpu_has_fast_bf16() -> bool:
+    """Whether this CPU computes in bf16 natively (AMX or AVX-512 BF16).
+
+    Measured: with AMX, bf16 runs the encoder about 4x faster than fp32; on an AVX-512 CPU without BF16 it
+    runs 2.6x slower (320x240 on one thread: 206 ms against 79 ms), so bf16 is used only where it pays.
+    ``SCENELOC_CPU_BF16=0/1`` overrides the detection.
+    """
+    forced = os.environ.get("SCENELOC_CPU_BF16")
+    if forced in ("0", "1"):
+        return forced == "1"
+    for probe in ("_is_amx_tile_supported", "_is_avx512_bf16_supported"):  # private in torch 2.x, hence getattr
+        fn = getattr(torch.cpu, probe, None)
+        try:
+            if fn is not None and fn():
+                return True
+        except Exception:  # noqa: BLE001 - a probe that fails just means "not known to be fast"
+            pass
+    return False
+
+
 def autocast(device: torch.device, enabled: bool = True):
-    """bf16 autocast on CPU (AMX / AVX-512 bf16 make it ~4x faster), fp16 on CUDA."""
-    dtype = torch.bfloat16 if device.type == "cpu" else torch.float16
-    return torch.autocast(device.type, dtype=dtype, enabled=enabled)
+    """Mixed precision where it is faster: fp16 on CUDA, bf16 on CPUs with native bf16, else fp32."""
+    if device.type == "cpu":
+        return torch.autocast("cpu", dtype=torch.bfloat16, enabled=enabled and cpu_has_fast_bf16())
+    return torch.autocast(device.type, dtype=torch.float16, enabled=enabled)
 
 
 # --- model file ------------------------------------------------------------------------------------

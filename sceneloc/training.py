@@ -321,7 +321,7 @@ def _run_phase(kind: str, phase: int, net: SceneCoordNet, ctx: dict, state: dict
                 frame, uv, target, depth = buf.frame[sel], buf.uv[sel], buf.target[sel], buf.depth[sel]
                 valid = np.ones(len(sel), bool)
                 with autocast(dev):
-                    out = head_flat(net.head, buf.features[torch.from_numpy(sel)].to(dev))
+                    out = head_flat(net.head, buf.features[torch.from_numpy(sel)].to(dev).float())  # bf16 store
                 xyz = out.float() * net.scale + net.center.view(1, 3)
             loss, ang, tau = scene_loss(xyz, frame, uv, target, depth, valid, ts, ctx["tens"], p, state, cfg, px,
                                         ctx["prior_depth"], rng, dev)

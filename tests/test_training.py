@@ -227,3 +227,17 @@ def test_head_warmup_runs_head_then_end_to_end_then_head(tiny_scene, tmp_path, m
     assert read_model_payload(r.model_path)["meta"]["training"]["head_warmup"] == 0.3
     with pytest.raises(InputError, match="head_warmup"):
         training.train(tiny_scene, tmp_path / "x.pt", iterations=5, head_warmup=0.6, head_fraction=0.5, **FAST)
+
+
+def test_cpu_autocast_uses_bf16_only_where_the_cpu_has_it(monkeypatch):
+    """bf16 autocast is 2.6x slower than fp32 on AVX-512 CPUs without BF16: it follows the detection/override."""
+    from sceneloc.model import autocast, cpu_has_fast_bf16
+
+    conv = torch.nn.Conv2d(1, 4, 3)
+    x = torch.randn(1, 1, 8, 8)
+    for forced, dtype in (("0", torch.float32), ("1", torch.bfloat16)):
+        monkeypatch.setenv("SCENELOC_CPU_BF16", forced)
+        cpu_has_fast_bf16.cache_clear()
+        with autocast(torch.device("cpu")):
+            assert conv(x).dtype == dtype
+    cpu_has_fast_bf16.cache_clear()
