@@ -53,7 +53,7 @@ def environment(device: str) -> dict:
     import torch
 
     from . import __version__
-    from .model import pick_device
+    from .model import cpu_has_fast_bf16, pick_device
 
     cpu = platform.processor()
     try:
@@ -70,6 +70,8 @@ def environment(device: str) -> dict:
         "kornia": kornia.__version__, "numpy": np.__version__, "device": str(dev),
         "gpu": torch.cuda.get_device_name(0) if dev.type == "cuda" else None,
         "torch_threads": torch.get_num_threads(), "cpu_count": os.cpu_count(), "cpu": cpu,
+        # training speed differs ~6x between CPUs with and without native bf16 (README, "Speed and hardware")
+        "cpu_fast_bf16": cpu_has_fast_bf16(),
     }
 
 

@@ -7,6 +7,7 @@ A step costs a small MLP instead of a CNN forward and backward pass, which is wh
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass
 
 import cv2
@@ -42,31 +43,40 @@ def _affine(rng: np.random.Generator, W: int, H: int) -> np.ndarray:
 
 @torch.no_grad()
 def build_buffer(encoder: torch.nn.Module, ts: TrainingSet, device: torch.device, passes: int = 2, seed: int = 0,
-                 progress: bool = True) -> FeatureBuffer:
-    """Encoder features of every view: pass 0 as is, further passes randomly zoomed, rotated and re-lit."""
+                 progress: bool = True, max_seconds: float | None = None) -> FeatureBuffer:
+    """Encoder features of every view: pass 0 as is, further passes randomly zoomed, rotated and re-lit.
+
+    ``max_seconds`` stops early (views in random order within each pass, so the buffer still spans the
+    scene): on a CPU without fast bf16 a full buffer of 600 views x 2 passes costs about 100 s on one
+    thread, more than a short phase's whole budget.
+    """
     rng = np.random.default_rng(seed)
     encoder.eval()
     H, W = ts.images[0].shape
     cells = output_pixel_centers(H, W).reshape(-1, 2)
     feats, frames, uvs = [], [], []
     bar = tqdm(total=passes * len(ts.images), desc="train: feature buffer", unit="view", disable=not progress)
-    for p in range(passes):
-        for i, img in enumerate(ts.images):
-            A = np.array([[1.0, 0, 0], [0, 1.0, 0]]) if p == 0 else _affine(rng, W, H)
-            g = img.astype(np.float32)
-            if p > 0:
-                M = np.hstack([A[:, :2], (A[:, :2] @ [0.5, 0.5] + A[:, 2] - 0.5)[:, None]])
-                g = cv2.warpAffine(g, M, (W, H), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                                   borderMode=cv2.BORDER_REFLECT101) * rng.uniform(0.9, 1.1) + rng.uniform(-8, 8)
-            x = torch.from_numpy(normalise_gray(g))[None, None].to(device).contiguous(memory_format=torch.channels_last)
-            with autocast(device):
-                f = encoder(x)[0, :, : H // OUTPUT_STRIDE, : W // OUTPUT_STRIDE]  # sizes not divisible by 8
-            uv = cells @ A[:, :2].T + A[:, 2]
-            inside = (uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H)
-            feats.append(f.reshape(f.shape[0], -1).T[torch.from_numpy(inside).to(device)].to(torch.bfloat16).cpu())
-            frames.append(np.full(int(inside.sum()), i, np.int64))
-            uvs.append(uv[inside])
-            bar.update()
+    t0 = time.monotonic()
+    order = [(p, int(i)) for p in range(passes) for i in rng.permutation(len(ts.images))]
+    for n, (p, i) in enumerate(order):
+        if max_seconds is not None and n >= 8 and time.monotonic() - t0 > max_seconds:
+            break
+        img = ts.images[i]
+        A = np.array([[1.0, 0, 0], [0, 1.0, 0]]) if p == 0 else _affine(rng, W, H)
+        g = img.astype(np.float32)
+        if p > 0:
+            M = np.hstack([A[:, :2], (A[:, :2] @ [0.5, 0.5] + A[:, 2] - 0.5)[:, None]])
+            g = cv2.warpAffine(g, M, (W, H), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                               borderMode=cv2.BORDER_REFLECT101) * rng.uniform(0.9, 1.1) + rng.uniform(-8, 8)
+        x = torch.from_numpy(normalise_gray(g))[None, None].to(device).contiguous(memory_format=torch.channels_last)
+        with autocast(device):
+            f = encoder(x)[0, :, : H // OUTPUT_STRIDE, : W // OUTPUT_STRIDE]  # sizes not divisible by 8
+        uv = cells @ A[:, :2].T + A[:, 2]
+        inside = (uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H)
+        feats.append(f.reshape(f.shape[0], -1).T[torch.from_numpy(inside).to(device)].to(torch.bfloat16).cpu())
+        frames.append(np.full(int(inside.sum()), i, np.int64))
+        uvs.append(uv[inside])
+        bar.update()
     bar.close()
     frame, uv = np.concatenate(frames), np.concatenate(uvs)
     target, depth = ts.targets_at(frame, uv)

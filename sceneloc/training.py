@@ -60,6 +60,9 @@ class TrainConfig:
     head_hidden: int = 256  # width of the head's 1x1 convolutions
     head_lr: float = 3e-3
     buffer_passes: int = 2  # copies of every view in the buffer (the first unaugmented)
+    # at most this share of a head phase's time budget goes to building its buffer (views in random order):
+    # without fast bf16 a full buffer costs ~100 s on one CPU thread, more than a short warm-up's budget
+    buffer_max_share: float = 0.5
     checkpoint_minutes: float = 2.0
     threads: int | None = None  # torch CPU threads (default: torch's; 1 is far faster on a busy machine)
     seed: int = 0
@@ -280,7 +283,8 @@ def _run_phase(kind: str, phase: int, net: SceneCoordNet, ctx: dict, state: dict
         net.train()
     else:
         t0 = time.monotonic()
-        buf = build_buffer(net.encoder, ts, dev, passes=cfg.buffer_passes, seed=cfg.seed, progress=progress)
+        buf = build_buffer(net.encoder, ts, dev, passes=cfg.buffer_passes, seed=cfg.seed, progress=progress,
+                           max_seconds=cfg.buffer_max_share * budget_s if budget_s else None)
         if state["phase_step"] == 0:  # building the buffer is part of the budget
             state["elapsed"] += time.monotonic() - t0
             state["phase_elapsed"] += time.monotonic() - t0

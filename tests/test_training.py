@@ -134,8 +134,9 @@ def test_buffer_cells_carry_their_source_pixels(tiny_scene):
     assert len(buf) > len(ts.images) * n_cells  # the augmented pass adds cells
     # pass 0 is unaugmented: its cells sit on the stride-8 grid and their targets are the depth's 3D points
     assert np.allclose(buf.uv[:n_cells, 0] % 8, 4) and np.allclose(buf.uv[:n_cells, 1] % 8, 4)
+    assert (buf.frame[:n_cells] == buf.frame[0]).all()  # views in random order, one view's cells together
     scene = load_scene(tiny_scene)
-    f = scene.train[0]
+    f = scene.train[int(buf.frame[0])]
     from sceneloc.geometry import backproject_depth
 
     X = backproject_depth(scene.load_depth(f), scene.K, f.world_from_cam)
@@ -143,6 +144,20 @@ def test_buffer_cells_carry_their_source_pixels(tiny_scene):
     ok = np.isfinite(buf.target[:n_cells, 0])
     assert ok.mean() > 0.9
     assert np.abs(X[v, u][ok] - buf.target[:n_cells][ok]).max() < 0.01
+
+
+def test_buffer_time_cap_keeps_views_from_the_whole_scene(tiny_scene):
+    """max_seconds=0 stops after the minimum of 8 views, drawn from across the sequence, all unaugmented."""
+    from sceneloc.buffer import build_buffer
+    from sceneloc.model import SceneCoordNet
+    from sceneloc.trainset import load_training_set
+
+    ts = load_training_set(tiny_scene, progress=False)
+    assert len(ts.images) > 8
+    buf = build_buffer(SceneCoordNet().encoder, ts, torch.device("cpu"), passes=2, progress=False, max_seconds=0.0)
+    views = np.unique(buf.frame)
+    assert len(views) == 8 and len(buf) == 8 * (120 // 8) * (160 // 8)
+    assert views.max() - views.min() > len(ts.images) / 2  # random order, not the first eight
 
 
 def test_augmented_crops_keep_their_source_pixels(tiny_scene, monkeypatch):

@@ -13,12 +13,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import time
 from pathlib import Path
 
 import numpy as np
 
+from sceneloc.benchmark import environment
 from sceneloc.data import load_scene
 from sceneloc.localize import Localizer
 from sceneloc.metrics import frame_errors, json_safe, summarize
@@ -102,7 +102,7 @@ def main() -> None:
                   f"median {100 * (row['median_t_m'] or np.nan):.1f} cm / {row['median_r_deg'] or np.nan:.2f} deg  "
                   f"query {row['query_ms_median']:.0f} ms", flush=True)
             (out / "bench_train.json").write_text(json.dumps(json_safe(
-                {"scene": str(scene_dir), "test_frames": len(frames), "cpu_count": os.cpu_count(), "rows": rows}), indent=2))
+                {"scene": str(scene_dir), "test_frames": len(frames), "environment": environment("cpu"), "rows": rows}), indent=2))
     lines = ["| encoder | supervision | minutes | iterations | 2cm/2° | 5cm/5° | 10cm/10° | median cm | median ° | query ms |",
              "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
