@@ -88,6 +88,11 @@ def main() -> None:
     step = max(1, len(scene.test) // args.max_test)
     frames = scene.test[::step][: args.max_test]
     extra = {k: _parse_value(v) for k, v in (o.split("=", 1) for o in args.train_option)}
+    for key in ("seed", "minutes", "supervision", "encoder"):
+        if key in extra:
+            ap.error(f"--train-option {key}=...: use --{key} instead")
+    if "device" in extra:
+        ap.error("--train-option device=...: bench_train.py trains and scores on the CPU")
     rows = []
     for enc, sup in ((e, s) for e in args.encoder for s in args.supervision):
         for minutes in args.minutes:
