@@ -27,7 +27,7 @@ from .atomic import atomic_path
 from .errors import InputError
 from .encoders import ENCODERS, FROM_PRETRAINED, FROZEN, fit_batchnorm, pretrained_encoder
 from .losses import angle_error_px, coord_error_px, robust, tau_schedule
-from .model import OUTPUT_STRIDE, SceneCoordNet, autocast, normalise_gray, pick_device, save_model
+from .model import OUTPUT_STRIDE, SceneCoordNet, autocast, cpu_has_fast_bf16, normalise_gray, pick_device, save_model
 from .trainset import TrainingSet, load_training_set
 
 ARCH = {"name": "sceneloc-fcn", "version": 1, "encoder": "scratch", "encoder_width": 16, "channels": 256,
@@ -59,7 +59,10 @@ class TrainConfig:
     head_batch: int = 4096  # buffer cells per head step, drawn from all views
     head_hidden: int = 256  # width of the head's 1x1 convolutions
     head_lr: float = 3e-3
-    buffer_passes: int = 2  # copies of every view in the buffer (the first unaugmented)
+    # copies of every view in the buffer (the first unaugmented); None: 2 on CUDA or a CPU with native bf16, else 1.
+    # Without native bf16 (5 min, one thread, default room) one pass measured 15.3% and 13.3% (seeds 0, 1) within
+    # 5cm/5deg against 6.7% for two: the second pass costs head steps the short budget needs
+    buffer_passes: int | None = None
     # at most this share of a head phase's time budget goes to building its buffer (views in random order):
     # without fast bf16 a full buffer costs ~100 s on one CPU thread, more than a short warm-up's budget
     buffer_max_share: float = 0.5
@@ -207,6 +210,8 @@ def train(scene: str | Path, model_path: str | Path, minutes: float | None = 10.
         raise InputError(f"train: head_warmup + head_fraction must be below 1, got {warmup} + {cfg.head_fraction}")
     model_path = Path(model_path)
     dev = pick_device(device)
+    if cfg.buffer_passes is None:
+        cfg.buffer_passes = 2 if dev.type == "cuda" or cpu_has_fast_bf16() else 1
     torch.manual_seed(cfg.seed)
     if dev.type == "cpu" and cfg.threads:  # otherwise torch's default: OMP_NUM_THREADS, else all cores
         torch.set_num_threads(cfg.threads)
@@ -262,6 +267,7 @@ def train(scene: str | Path, model_path: str | Path, minutes: float | None = 10.
             "supervision": ts.supervision,
             "training": {"iterations": state["step"], "seconds": round(state["elapsed"], 1), "batch": cfg.batch,
                          "crop": cfg.crop, "head_fraction": cfg.head_fraction, "head_warmup": warmup, "head_batch": cfg.head_batch,
+                         "buffer_passes": cfg.buffer_passes,
                          "frames": len(ts.images), "final_loss": float(np.mean(recent["loss"])),
                          "inlier_fraction_10px": float(np.mean(recent["inl"])), "device": str(dev), "seed": cfg.seed}}
     nbytes = save_model(model_path, net.eval(), meta)
