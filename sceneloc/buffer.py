@@ -19,6 +19,8 @@ from tqdm import tqdm
 from .model import OUTPUT_STRIDE, Head, autocast, normalise_gray, output_pixel_centers
 from .trainset import TrainingSet
 
+MIN_VIEWS = 8  # a time-capped buffer still holds at least this many views
+
 
 @dataclass
 class FeatureBuffer:
@@ -46,8 +48,8 @@ def build_buffer(encoder: torch.nn.Module, ts: TrainingSet, device: torch.device
                  progress: bool = True, max_seconds: float | None = None) -> FeatureBuffer:
     """Encoder features of every view: pass 0 as is, further passes randomly zoomed, rotated and re-lit.
 
-    ``max_seconds`` stops early (views in random order within each pass, so the buffer still spans the
-    scene): on a CPU without fast bf16 a full buffer of 600 views x 2 passes costs about 100 s on one
+    ``max_seconds`` stops early, after at least ``MIN_VIEWS`` views (views in random order within each pass,
+    so the buffer still spans the scene): on a CPU without fast bf16 a full buffer of 600 views x 2 passes costs about 100 s on one
     thread, more than a short phase's whole budget.
     """
     rng = np.random.default_rng(seed)
@@ -59,7 +61,7 @@ def build_buffer(encoder: torch.nn.Module, ts: TrainingSet, device: torch.device
     t0 = time.monotonic()
     order = [(p, int(i)) for p in range(passes) for i in rng.permutation(len(ts.images))]
     for n, (p, i) in enumerate(order):
-        if max_seconds is not None and n >= 8 and time.monotonic() - t0 > max_seconds:
+        if max_seconds is not None and n >= MIN_VIEWS and time.monotonic() - t0 > max_seconds:
             break
         img = ts.images[i]
         A = np.array([[1.0, 0, 0], [0, 1.0, 0]]) if p == 0 else _affine(rng, W, H)

@@ -17,6 +17,7 @@ import time
 
 import torch
 
+from sceneloc.atomic import write_text_atomic
 from sceneloc.benchmark import environment
 from sceneloc.buffer import head_flat
 from sceneloc.model import SceneCoordNet
@@ -91,8 +92,7 @@ def main() -> None:
             print(f"threads {threads} {row['precision']}: " + ", ".join(
                 f"{k} {v:.0f}" for k, v in row.items() if k.endswith("_ms")), flush=True)
     if args.out:
-        with open(args.out, "w") as f:
-            json.dump({"environment": env, "rows": rows}, f, indent=2)
+        write_text_atomic(args.out, json.dumps({"environment": env, "rows": rows}, indent=2))
 
 
 if __name__ == "__main__":
