@@ -16,7 +16,7 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
-from .model import OUTPUT_STRIDE, Head, autocast, normalise_gray, output_pixel_centers
+from .model import OUTPUT_STRIDE, Head, autocast, fuse_conv_bn, normalise_gray, output_pixel_centers
 from .trainset import TrainingSet
 
 MIN_VIEWS = 8  # a time-capped buffer still holds at least this many views
@@ -54,6 +54,7 @@ def build_buffer(encoder: torch.nn.Module, ts: TrainingSet, device: torch.device
     """
     rng = np.random.default_rng(seed)
     encoder.eval()
+    encoder = fuse_conv_bn(encoder)  # a frozen copy: eval-mode BatchNorm folded away, about 1.5x faster
     H, W = ts.images[0].shape
     cells = output_pixel_centers(H, W).reshape(-1, 2)
     feats, frames, uvs = [], [], []

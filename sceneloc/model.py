@@ -64,6 +64,28 @@ class Head(nn.Module):
         return self.out(h + self.block(h))
 
 
+def fuse_conv_bn(module: nn.Module) -> nn.Module:
+    """A frozen inference copy of ``module`` with every conv + BatchNorm pair folded into one conv.
+
+    Same outputs as ``module.eval()`` up to rounding; measured 51 -> 33 ms for the default network on a
+    320x240 query (2 threads, AVX-512 CPU without bf16), since eval-mode BatchNorm is a separate pass over
+    every feature map. Used for queries and for building the feature buffer, never for training.
+    """
+    import copy
+
+    from torch.nn.utils.fusion import fuse_conv_bn_eval
+
+    fused = copy.deepcopy(module).eval()
+    for seq in fused.modules():
+        if isinstance(seq, nn.Sequential):
+            for i in range(len(seq) - 1):
+                if isinstance(seq[i], nn.Conv2d) and isinstance(seq[i + 1], nn.BatchNorm2d):
+                    seq[i], seq[i + 1] = fuse_conv_bn_eval(seq[i], seq[i + 1]), nn.Identity()
+    for prm in fused.parameters():
+        prm.requires_grad_(False)
+    return fused.to(memory_format=torch.channels_last)  # new conv weights come out in the default layout
+
+
 class SceneCoordNet(nn.Module):
     """Image (b, 1, h, w) normalised grayscale -> world XYZ (b, 3, h/8, w/8) in metres."""
 
@@ -145,6 +167,14 @@ class ModelFile:
 
     net: SceneCoordNet
     meta: dict = field(default_factory=dict)
+    _inference_net: SceneCoordNet | None = field(default=None, repr=False)
+
+    @property
+    def inference_net(self) -> SceneCoordNet:
+        """``net`` with BatchNorm folded into the convolutions (:func:`fuse_conv_bn`), built once."""
+        if self._inference_net is None:
+            self._inference_net = fuse_conv_bn(self.net)
+        return self._inference_net
 
     @property
     def train_size(self) -> tuple[int, int]:
@@ -260,9 +290,10 @@ def predict_coords(model: ModelFile, rgb_hw3: np.ndarray, K: np.ndarray) -> tupl
     nw = max(OUTPUT_STRIDE, int(round(w * s / OUTPUT_STRIDE)) * OUTPUT_STRIDE)
     nh = max(OUTPUT_STRIDE, int(round(h * s / OUTPUT_STRIDE)) * OUTPUT_STRIDE)
     img = cv2.resize(rgb_hw3, (nw, nh), interpolation=cv2.INTER_AREA) if (nw, nh) != (w, h) else rgb_hw3
-    device = next(model.net.parameters()).device
+    net = model.inference_net
+    device = next(net.parameters()).device
     x = to_network_input(img).to(device).contiguous(memory_format=torch.channels_last)
     with autocast(device):
-        coords = model.net(x)[0].permute(1, 2, 0).reshape(-1, 3).float().cpu().numpy().astype(np.float64)
+        coords = net(x)[0].permute(1, 2, 0).reshape(-1, 3).float().cpu().numpy().astype(np.float64)
     uv = output_pixel_centers(nh, nw).reshape(-1, 2) * [w / nw, h / nh]
     return coords, uv

@@ -16,11 +16,15 @@ import pycolmap
 
 from .geometry import cam_from_world_from_rvec_tvec, is_rigid, project, rvec_tvec_from_cam_from_world
 
-# Chosen by tools/bench_localize.py (figures in its docstring): OpenCV's USAC_FAST (P3P hypotheses,
-# local optimisation) was as accurate as classic P3P RANSAC on ground-truth coordinates with 50% and 80%
-# outliers and localized as many frames from network predictions, at 2x (50%) to 8x (80% outliers) less time;
-# MAGSAC localized fewer frames from network predictions, SQPnP/EPnP hypotheses were slower.
-DEFAULT_FLAGS = cv2.USAC_FAST
+# Chosen by tools/bench_localize.py (figures in its docstring): OpenCV's USAC (P3P hypotheses, MSAC score)
+# was as accurate as classic P3P RANSAC on ground-truth coordinates with 50% and 80% outliers and localized as
+# many frames from network predictions, at 2x (50%) to 8x (80% outliers) less time; MAGSAC localized fewer
+# frames from network predictions, SQPnP/EPnP hypotheses were slower. USAC's local optimisation (what the
+# USAC_FAST flag adds) is left out, since the LM and Cauchy refinement below do that job: on 150 test frames of
+# the default room it cut RANSAC from 34 to 9 ms (10-minute model; 43 to 13 ms for a 5-minute one) with
+# 5cm/5deg at 82.0% against 81.3% (46.0% against 46.7%). ``flags=None`` selects it; an OpenCV flag
+# (FLAG_NAMES) selects that solver instead.
+DEFAULT_FLAGS = None
 DEFAULT_ITERATIONS = 1000
 DEFAULT_CONFIDENCE = 0.9999
 DEFAULT_MIN_INLIERS = 20
@@ -33,7 +37,7 @@ ROBUST_SCALE = 0.25
 DEFAULT_MIN_SPREAD = 0.02  # inlier points must spread over at least 2% of their depth (second principal axis)
 FLAG_NAMES = {
     "p3p": cv2.SOLVEPNP_P3P, "ap3p": cv2.SOLVEPNP_AP3P, "epnp": cv2.SOLVEPNP_EPNP, "sqpnp": cv2.SOLVEPNP_SQPNP,
-    "usac_fast": cv2.USAC_FAST, "usac_default": cv2.USAC_DEFAULT, "usac_accurate": cv2.USAC_ACCURATE,
+    "usac_nolo": None, "usac_fast": cv2.USAC_FAST, "usac_default": cv2.USAC_DEFAULT, "usac_accurate": cv2.USAC_ACCURATE,
     "usac_magsac": cv2.USAC_MAGSAC,
 }
 
@@ -77,7 +81,7 @@ def reprojection_errors(uv_n2: np.ndarray, xyz_n3: np.ndarray, K: np.ndarray, ca
 
 def solve_pose(uv_n2: np.ndarray, xyz_n3: np.ndarray, K: np.ndarray, threshold_px: float = 10.0,
                iterations: int = DEFAULT_ITERATIONS, confidence: float = DEFAULT_CONFIDENCE,
-               flags: int = DEFAULT_FLAGS, min_inliers: int = DEFAULT_MIN_INLIERS, refine: bool = True,
+               flags: int | None = DEFAULT_FLAGS, min_inliers: int = DEFAULT_MIN_INLIERS, refine: bool = True,
                min_spread: float = DEFAULT_MIN_SPREAD, min_inlier_ratio: float = 0.0,
                seed: int | None = 0, robust_scale: float = ROBUST_SCALE) -> PnPResult:
     """cam_from_world from pixel coordinates (n, 2) and world points (n, 3), robust to outliers.
@@ -112,10 +116,13 @@ def solve_pose(uv_n2: np.ndarray, xyz_n3: np.ndarray, K: np.ndarray, threshold_p
         cv2.setRNGSeed(int(seed))
     t0 = time.perf_counter()
     try:
-        found, rvec, tvec, inl = cv2.solvePnPRansac(
-            np.ascontiguousarray(xyz), np.ascontiguousarray(uv), K, None,
-            iterationsCount=int(iterations), reprojectionError=float(threshold_px), confidence=float(confidence),
-            flags=int(flags))
+        if flags is None:
+            found, rvec, tvec, inl = _usac_no_local_optimisation(xyz, uv, K, threshold_px, iterations, confidence, seed)
+        else:
+            found, rvec, tvec, inl = cv2.solvePnPRansac(
+                np.ascontiguousarray(xyz), np.ascontiguousarray(uv), K, None,
+                iterationsCount=int(iterations), reprojectionError=float(threshold_px), confidence=float(confidence),
+                flags=int(flags))
     except cv2.error as e:  # degenerate configurations make some solvers throw instead of returning False
         return failed(f"RANSAC failed ({str(e).strip().splitlines()[-1][:120]})", 1000 * (time.perf_counter() - t0))
     t_ransac = 1000 * (time.perf_counter() - t0)
@@ -172,6 +179,20 @@ def solve_pose(uv_n2: np.ndarray, xyz_n3: np.ndarray, K: np.ndarray, threshold_p
         result.reason = (f"degenerate inliers: the {result.num_inliers} inlier points span only {100 * spread:.1f} cm "
                          f"at {depth:.2f} m")
     return result
+
+
+def _usac_no_local_optimisation(xyz: np.ndarray, uv: np.ndarray, K: np.ndarray, threshold_px: float,
+                                iterations: int, confidence: float, seed: int | None):
+    """OpenCV USAC PnP (uniform sampling, MSAC score, least-squares polish), no local optimisation."""
+    params = cv2.UsacParams()
+    params.threshold, params.confidence, params.maxIterations = float(threshold_px), float(confidence), int(iterations)
+    params.sampler, params.score = cv2.SAMPLING_UNIFORM, cv2.SCORE_METHOD_MSAC
+    params.loMethod, params.final_polisher = cv2.LOCAL_OPTIM_NULL, cv2.LSQ_POLISHER
+    if seed is not None:  # USAC keeps its own generator: cv2.setRNGSeed does not reach it
+        params.randomGeneratorState = int(seed)
+    found, _, rvec, tvec, inl = cv2.solvePnPRansac(np.ascontiguousarray(xyz), np.ascontiguousarray(uv), K.copy(), None,
+                                                   params=params)
+    return found, rvec, tvec, inl
 
 
 def _robust_refine(cam_from_world: np.ndarray, uv: np.ndarray, xyz: np.ndarray, inliers: np.ndarray, K: np.ndarray,

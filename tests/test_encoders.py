@@ -121,3 +121,25 @@ def test_pretraining_correspondences_see_the_same_3d_point(tiny_scene):
         assert np.nanmedian(d) < 0.02, np.nanmedian(d)  # pixel quantisation of the depth lookup only
         checked += len(idx)
     assert checked > 20
+
+
+def test_folded_batchnorm_gives_the_same_coordinates_and_leaves_the_network_alone():
+    from sceneloc.model import SceneCoordNet, fuse_conv_bn
+
+    torch.manual_seed(0)
+    net = SceneCoordNet(center=(1.0, -2.0, 0.5), scale=3.0)
+    for m in net.modules():  # BatchNorm statistics far from the identity, so that folding them matters
+        if isinstance(m, torch.nn.BatchNorm2d):
+            m.running_mean.uniform_(-1, 1)
+            m.running_var.uniform_(0.2, 3.0)
+            m.weight.data.uniform_(0.5, 2.0)
+            m.bias.data.uniform_(-0.5, 0.5)
+    net.eval()
+    x = torch.randn(2, 1, 64, 96)
+    fused = fuse_conv_bn(net)
+    assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in fused.modules())
+    assert sum(isinstance(m, torch.nn.BatchNorm2d) for m in net.modules()) == 8  # the original keeps its layers
+    with torch.no_grad():
+        ref, out = net(x), fused(x.contiguous(memory_format=torch.channels_last))
+    assert ref.abs().max() > 1.0
+    assert torch.allclose(out, ref, atol=1e-4 * float(ref.abs().max()))

@@ -25,7 +25,7 @@ def _correspondences(scene_root, outlier_fraction=0.5, pixel_noise=0.0, seed=0):
     return uv, xyz, scene.K, frame.cam_from_world, outlier
 
 
-@pytest.mark.parametrize("flags", ["p3p", "usac_fast"])
+@pytest.mark.parametrize("flags", ["p3p", "usac_fast", "usac_nolo"])
 def test_ground_truth_pose_from_half_outliers(tiny_scene, flags):
     uv, xyz, K, gt, outlier = _correspondences(tiny_scene)
     assert outlier.mean() == pytest.approx(0.5, abs=0.05)
@@ -38,6 +38,15 @@ def test_ground_truth_pose_from_half_outliers(tiny_scene, flags):
     assert r.inlier_mask[valid & ~outlier].mean() > 0.99
     assert r.inlier_mask[outlier].mean() < 0.02
     assert r.median_reprojection_error_px < 0.05
+
+
+def test_default_ransac_finds_the_pose_among_80_percent_outliers(tiny_scene):
+    uv, xyz, K, gt, outlier = _correspondences(tiny_scene, outlier_fraction=0.8, pixel_noise=0.5, seed=2)
+    r = solve_pose(uv, xyz, K, threshold_px=2.0)
+    assert r.ok, r.reason
+    dt, dr = pose_error(r.cam_from_world, gt)
+    assert dt < 2e-3 and np.degrees(dr) < 0.1
+    assert r.inlier_mask[outlier].mean() < 0.02
 
 
 def test_errors_and_inliers_are_those_of_the_returned_pose(tiny_scene):
