@@ -37,6 +37,10 @@ absolute times are pessimistic), 12 test frames of a rendered 640x480 room (80 t
        RANSAC ran to failure, its worst case); small model: 35 ms (network 3.7 ms).
        2 torch threads on the same loaded machine: 1104 ms (network 886 ms): when the cores are shared,
        torch's second thread makes the network ~20x slower (a single thread is the safe choice there).
+  D. 2026-12-16, AVX-512 CPU without AMX, 2 threads, 150 test frames, a 10-minute model (81.3% within 5cm/5deg):
+     USAC_FAST's local optimisation cost 34 ms a query and gained nothing over what the LM + Cauchy refinement
+     that follows does anyway: USAC with LOCAL_OPTIM_NULL and an LSQ polish ("usac_nolo", now the default)
+     took 9 ms with 82.0% (5-minute model: 13 against 43 ms, 46.0% against 46.7%).
 """
 
 from __future__ import annotations
@@ -92,8 +96,8 @@ def evaluate(cases, K, gts, **kw) -> dict:
             "5cm5deg": float(np.mean((dt < 0.05) & (dr < 5))), "10cm10deg": float(np.mean((dt < 0.10) & (dr < 10)))}
 
 
-VARIANTS = [(f, 10.0, 1000) for f in ("p3p", "ap3p", "sqpnp", "usac_fast", "usac_default", "usac_magsac")] + \
-    [("p3p", thr, 1000) for thr in (5.0, 20.0)] + [("usac_fast", thr, 1000) for thr in (5.0, 20.0)] + \
+VARIANTS = [(f, 10.0, 1000) for f in ("p3p", "ap3p", "sqpnp", "usac_nolo", "usac_fast", "usac_default", "usac_magsac")] + \
+    [("p3p", thr, 1000) for thr in (5.0, 20.0)] + [(f, thr, 1000) for f in ("usac_nolo", "usac_fast") for thr in (5.0, 20.0)] + \
     [("p3p", 10.0, it) for it in (100, 10000)]
 
 
