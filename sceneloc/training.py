@@ -196,6 +196,14 @@ def train(scene: str | Path, model_path: str | Path, minutes: float | None = 10.
     follows its share, so the model at the end is the one to keep. A checkpoint is written every
     ``checkpoint_minutes`` next to the model (and on Ctrl-C); ``resume=True`` continues from it.
     """
+    threads_before = torch.get_num_threads()
+    try:
+        return _train(scene, model_path, minutes, iterations, supervision, device, resume, seed, progress, **options)
+    finally:  # ``threads`` is for this training only: the caller's queries afterwards get their own setting
+        torch.set_num_threads(threads_before)
+
+
+def _train(scene, model_path, minutes, iterations, supervision, device, resume, seed, progress, **options) -> TrainResult:
     cfg = TrainConfig(minutes=minutes, iterations=iterations, supervision=supervision, seed=seed, **options)
     if cfg.minutes is None and cfg.iterations is None:
         raise InputError("train: give --minutes or --iterations")

@@ -256,3 +256,10 @@ def test_cpu_autocast_uses_bf16_only_where_the_cpu_has_it(monkeypatch):
         with autocast(torch.device("cpu")):
             assert conv(x).dtype == dtype
     cpu_has_fast_bf16.cache_clear()
+
+
+def test_training_threads_do_not_outlive_the_training(tiny_scene, tmp_path):
+    before = torch.get_num_threads()
+    want = 1 if before > 1 else 2
+    training.train(tiny_scene, tmp_path / "m.pt", minutes=None, iterations=2, supervision="depth", threads=want, **FAST)
+    assert torch.get_num_threads() == before  # the benchmark's queries ran on one thread when this leaked
