@@ -54,7 +54,7 @@ def build_buffer(encoder: torch.nn.Module, ts: TrainingSet, device: torch.device
     """
     rng = np.random.default_rng(seed)
     encoder.eval()
-    encoder = fuse_conv_bn(encoder)  # a frozen copy: eval-mode BatchNorm folded away, about 1.5x faster
+    encoder = fuse_conv_bn(encoder)  # a frozen copy with BatchNorm folded into the convolutions (faster)
     H, W = ts.images[0].shape
     cells = output_pixel_centers(H, W).reshape(-1, 2)
     feats, frames, uvs = [], [], []

@@ -67,9 +67,9 @@ class Head(nn.Module):
 def fuse_conv_bn(module: nn.Module) -> nn.Module:
     """A frozen inference copy of ``module`` with every conv + BatchNorm pair folded into one conv.
 
-    Same outputs as ``module.eval()`` up to rounding; measured 51 -> 33 ms for the default network on a
-    320x240 query (2 threads, AVX-512 CPU without bf16), since eval-mode BatchNorm is a separate pass over
-    every feature map. Used for queries and for building the feature buffer, never for training.
+    Same outputs as ``module.eval()`` up to rounding, without eval-mode BatchNorm's separate pass over every
+    feature map: on a 320x240 view the default encoder went from 38 to 32 ms and the whole network from 47 to
+    43 ms (2 threads, AVX-512 CPU without bf16; ``tools/bench_step.py --threads 2``). Used for queries and for building the feature buffer, never for training.
     """
     import copy
 

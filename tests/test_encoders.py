@@ -9,7 +9,7 @@ import torch
 
 from sceneloc import encoders, training
 from sceneloc.errors import InputError
-from sceneloc.model import Encoder, load_model, predict_coords, read_model_payload
+from sceneloc.model import Encoder, SceneCoordNet, fuse_conv_bn, load_model, predict_coords, read_model_payload
 
 ROOT = Path(__file__).resolve().parents[1]
 FAST = dict(crop=64, batch=8, scale=1.0, progress=False, device="cpu")
@@ -124,8 +124,6 @@ def test_pretraining_correspondences_see_the_same_3d_point(tiny_scene):
 
 
 def test_folded_batchnorm_gives_the_same_coordinates_and_leaves_the_network_alone():
-    from sceneloc.model import SceneCoordNet, fuse_conv_bn
-
     torch.manual_seed(0)
     net = SceneCoordNet(center=(1.0, -2.0, 0.5), scale=3.0)
     for m in net.modules():  # BatchNorm statistics far from the identity, so that folding them matters

@@ -40,7 +40,10 @@ absolute times are pessimistic), 12 test frames of a rendered 640x480 room (80 t
   D. 2026-12-16, AVX-512 CPU without AMX, 2 threads, 150 test frames, a 10-minute model (81.3% within 5cm/5deg):
      USAC_FAST's local optimisation cost 34 ms a query and gained nothing over what the LM + Cauchy refinement
      that follows does anyway: USAC with LOCAL_OPTIM_NULL and an LSQ polish ("usac_nolo", now the default)
-     took 9 ms with 82.0% (5-minute model: 13 against 43 ms, 46.0% against 46.7%).
+     took 9 ms with 82.0% (5-minute model: 13 against 43 ms, 46.0% against 46.7%). Rerun with this tool,
+     `--scene ROOM640 --model MODEL10 --frames 30 --threads 2` (ms include the refinement): B, 20 px, test frames:
+     usac_nolo 24.8 ms 80.0%, usac_fast 61.1 ms 76.7%; A (ground truth, 50% / 80% outliers, 10 px): the same
+     0.08 / 0.11 cm for both, usac_nolo 31 / 42 ms, usac_fast 43 / 51 ms.
 """
 
 from __future__ import annotations

@@ -4,7 +4,8 @@ Training accuracy per minute follows the step rate, and the step rate differs se
 bf16 autocast is fast only with native bf16 (AMX or AVX-512 BF16), so sceneloc uses it only there
 (``sceneloc.model.cpu_has_fast_bf16``). Prints median milliseconds of: an end-to-end training step (8 crops of
 128x128, forward, backward, AdamW), a head step on 4096 buffer cells, the encoder on one 320x240 view (one
-view of the feature buffer) and the network on one 320x240 query, for each precision and thread count.
+view of the feature buffer) and the network on one 320x240 query, the last two also with BatchNorm folded into
+the convolutions (``_folded``, what sceneloc runs), for each precision and thread count.
 
     python tools/bench_step.py --threads 1 2
 """
@@ -20,7 +21,7 @@ import torch
 from sceneloc.atomic import write_text_atomic
 from sceneloc.benchmark import environment
 from sceneloc.buffer import head_flat
-from sceneloc.model import SceneCoordNet
+from sceneloc.model import SceneCoordNet, fuse_conv_bn
 
 
 def _median_ms(fn, repeats: int, warmup: int = 3) -> float:
@@ -70,8 +71,21 @@ def measure(bf16: bool, repeats: int) -> dict:
         with cast:
             net(view)
 
+    fused = fuse_conv_bn(net.eval())  # what the buffer and the queries run (BatchNorm folded)
+
+    @torch.no_grad()
+    def fused_encoder():
+        with cast:
+            fused.encoder(view)
+
+    @torch.no_grad()
+    def fused_query():
+        with cast:
+            fused(view)
+
     return {"e2e_step_ms": _median_ms(e2e, repeats), "head_step_ms": _median_ms(head, repeats),
-            "buffer_view_ms": _median_ms(encoder, repeats), "query_network_ms": _median_ms(query, repeats)}
+            "buffer_view_ms": _median_ms(encoder, repeats), "buffer_view_folded_ms": _median_ms(fused_encoder, repeats),
+            "query_network_ms": _median_ms(query, repeats), "query_network_folded_ms": _median_ms(fused_query, repeats)}
 
 
 def main() -> None:
