@@ -33,7 +33,7 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
-from sceneloc.encoders import save_encoder
+from sceneloc.encoders import read_encoder_file, save_encoder
 from sceneloc.model import OUTPUT_STRIDE, Encoder, autocast, normalise_gray, output_pixel_centers, pick_device
 from sceneloc.synth import synth_scene
 from sceneloc.trainset import TrainingSet, load_training_set
@@ -135,6 +135,8 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--resume", action="store_true")
+    ap.add_argument("--init", default=None,
+                    help="start from this encoder file (e.g. the shipped one) instead of random weights")
     args = ap.parse_args()
     dev = pick_device(args.device)
     if args.threads:
@@ -147,6 +149,13 @@ def main() -> None:
     out = Path(args.out)
     ckpt = Path(str(out) + ".ckpt")
     state = {"step": 0, "elapsed": 0.0}
+    init = None
+    if args.init:  # continue an earlier pretraining: its steps are recorded in the metadata
+        payload = read_encoder_file(args.init)
+        if payload["meta"]["arch"] != {k: ARCH[k] for k in ("encoder_width", "channels")}:
+            raise SystemExit(f"{args.init}: encoder architecture {payload['meta']['arch']} is not sceneloc's")
+        enc.load_state_dict({k: v.float() for k, v in payload["state_dict"].items()})
+        init = {"file": Path(args.init).name, "hash": payload["hash"], "pretraining": payload["meta"].get("pretraining")}
     if args.resume and ckpt.exists():
         saved = torch.load(ckpt, map_location="cpu", weights_only=True)
         enc.load_state_dict(saved["net"])
@@ -240,7 +249,7 @@ def main() -> None:
                             "frames_per_scene": args.frames, "steps": state["step"], "seconds": round(state["elapsed"], 1),
                             "batch_pairs": args.batch, "crop": args.crop, "max_gap": args.max_gap,
                             "temperature": args.temperature, "neighbour_m": args.neighbour_m, "lr": args.lr, "gain": args.gain, "offset": args.offset,
-                            "seed": args.seed, "device": str(dev), "torch": str(torch.__version__),
+                            "seed": args.seed, "device": str(dev), "torch": str(torch.__version__), "init": init,
                             "final_loss": float(np.mean(recent["loss"])) if recent["loss"] else None,
                             "final_top1": float(np.mean(recent["top1"])) if recent["top1"] else None}}
     out.parent.mkdir(parents=True, exist_ok=True)
