@@ -98,6 +98,17 @@ def test_pretrain_tool_writes_a_loadable_encoder(tmp_path):
     assert r.returncode == 0, r.stderr[-2000:]
     enc, digest, meta = encoders.pretrained_encoder(out)
     assert meta["pretraining"]["steps"] == 3 and meta["pretraining"]["scenes"] == 2 and len(digest) == 16
+    # --init continues from that file: with a zero learning rate the convolutions keep its weights exactly
+    again = tmp_path / "enc2.pt"
+    r = subprocess.run([sys.executable, str(ROOT / "tools" / "pretrain_encoder.py"), "--data", str(tmp_path / "data"),
+                        "--out", str(again), "--scenes", "2", "--frames", "6", "--iterations", "2", "--batch", "2",
+                        "--crop", "64", "--device", "cpu", "--lr", "0", "--init", str(out)],
+                       capture_output=True, text=True, cwd=ROOT)
+    assert r.returncode == 0, r.stderr[-2000:]
+    enc2, _, meta2 = encoders.pretrained_encoder(again)
+    assert meta2["pretraining"]["init"]["hash"] == digest and meta2["pretraining"]["init"]["pretraining"]["steps"] == 3
+    convs = [k for k, v in enc.state_dict().items() if k.endswith("weight") and v.dim() == 4]
+    assert convs and all(torch.equal(enc.state_dict()[k], enc2.state_dict()[k]) for k in convs)
 
 
 def test_pretraining_correspondences_see_the_same_3d_point(tiny_scene):
