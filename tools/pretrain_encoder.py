@@ -128,6 +128,9 @@ def main() -> None:
     ap.add_argument("--temperature", type=float, default=0.07)
     ap.add_argument("--neighbour-m", type=float, default=0.0,
                     help="3D points closer than this (metres) to the anchor's are not used as its negatives")
+    ap.add_argument("--soft-m", type=float, default=0.0,
+                    help="soft targets: weight every point of the batch by a Gaussian (this sigma, metres) of its 3D "
+                         "distance to the anchor's, so that features vary smoothly over surfaces (0: one-hot)")
     ap.add_argument("--lr", type=float, default=2e-3)
     ap.add_argument("--gain", type=float, default=0.2, help="brightness jitter: gain in 1 +- this")
     ap.add_argument("--offset", type=float, default=12.0, help="brightness jitter: offset in +- this (grey levels)")
@@ -221,7 +224,10 @@ def main() -> None:
                 near = torch.cdist(pts, pts) < args.neighbour_m
                 near.fill_diagonal_(False)
                 logits = logits.masked_fill(near, float("-inf"))
-            loss = 0.5 * (F.cross_entropy(logits, labels) + F.cross_entropy(logits.T, labels))
+            target = labels
+            if args.soft_m > 0:  # symmetric, so the same soft targets serve both directions
+                target = torch.softmax(-torch.cdist(pts, pts).square() / (2 * args.soft_m ** 2), dim=1)
+            loss = 0.5 * (F.cross_entropy(logits, target) + F.cross_entropy(logits.T, target))
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
@@ -248,7 +254,7 @@ def main() -> None:
             "pretraining": {"objective": "cross-view InfoNCE", "scenes": len(sets), "first_seed": FIRST_SEED,
                             "frames_per_scene": args.frames, "steps": state["step"], "seconds": round(state["elapsed"], 1),
                             "batch_pairs": args.batch, "crop": args.crop, "max_gap": args.max_gap,
-                            "temperature": args.temperature, "neighbour_m": args.neighbour_m, "lr": args.lr, "gain": args.gain, "offset": args.offset,
+                            "temperature": args.temperature, "neighbour_m": args.neighbour_m, "soft_m": args.soft_m, "lr": args.lr, "gain": args.gain, "offset": args.offset,
                             "seed": args.seed, "device": str(dev), "torch": str(torch.__version__), "init": init,
                             "final_loss": float(np.mean(recent["loss"])) if recent["loss"] else None,
                             "final_top1": float(np.mean(recent["top1"])) if recent["top1"] else None}}
