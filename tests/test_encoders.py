@@ -102,10 +102,11 @@ def test_pretrain_tool_writes_a_loadable_encoder(tmp_path):
     again = tmp_path / "enc2.pt"
     r = subprocess.run([sys.executable, str(ROOT / "tools" / "pretrain_encoder.py"), "--data", str(tmp_path / "data"),
                         "--out", str(again), "--scenes", "2", "--frames", "6", "--iterations", "2", "--batch", "2",
-                        "--crop", "64", "--device", "cpu", "--lr", "0", "--init", str(out)],
+                        "--crop", "64", "--device", "cpu", "--lr", "0", "--init", str(out), "--soft-m", "0.05"],
                        capture_output=True, text=True, cwd=ROOT)
     assert r.returncode == 0, r.stderr[-2000:]
     enc2, _, meta2 = encoders.pretrained_encoder(again)
+    assert meta2["pretraining"]["soft_m"] == 0.05 and np.isfinite(meta2["pretraining"]["final_loss"])
     assert meta2["pretraining"]["init"]["hash"] == digest and meta2["pretraining"]["init"]["pretraining"]["steps"] == 3
     convs = [k for k, v in enc.state_dict().items() if k.endswith("weight") and v.dim() == 4]
     assert convs and all(torch.equal(enc.state_dict()[k], enc2.state_dict()[k]) for k in convs)
