@@ -33,7 +33,8 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
-from sceneloc.encoders import read_encoder_file, save_encoder
+from sceneloc.encoders import pretrained_encoder, save_encoder
+from sceneloc.errors import InputError
 from sceneloc.model import OUTPUT_STRIDE, Encoder, autocast, normalise_gray, output_pixel_centers, pick_device
 from sceneloc.synth import synth_scene
 from sceneloc.trainset import TrainingSet, load_training_set
@@ -141,6 +142,19 @@ def main() -> None:
     ap.add_argument("--init", default=None,
                     help="start from this encoder file (e.g. the shipped one) instead of random weights")
     args = ap.parse_args()
+    if args.soft_m > 0 and args.neighbour_m > 0:  # a masked neighbour with a soft target weight: infinite loss
+        ap.error("--soft-m and --neighbour-m exclude each other")
+    arch = {k: ARCH[k] for k in ("encoder_width", "channels")}
+    init, init_state = None, None
+    if args.init:  # checked before minutes of rendering; its pretraining is recorded in the new metadata
+        try:
+            init_enc, init_hash, init_meta = pretrained_encoder(args.init)
+        except InputError as e:
+            raise SystemExit(str(e))
+        if init_meta["arch"] != arch:
+            raise SystemExit(f"{args.init}: encoder architecture {init_meta['arch']} is not sceneloc's {arch}")
+        init_state = init_enc.state_dict()
+        init = {"file": Path(args.init).name, "hash": init_hash, "pretraining": init_meta.get("pretraining")}
     dev = pick_device(args.device)
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -152,13 +166,8 @@ def main() -> None:
     out = Path(args.out)
     ckpt = Path(str(out) + ".ckpt")
     state = {"step": 0, "elapsed": 0.0}
-    init = None
-    if args.init:  # continue an earlier pretraining: its steps are recorded in the metadata
-        payload = read_encoder_file(args.init)
-        if payload["meta"]["arch"] != {k: ARCH[k] for k in ("encoder_width", "channels")}:
-            raise SystemExit(f"{args.init}: encoder architecture {payload['meta']['arch']} is not sceneloc's")
-        enc.load_state_dict({k: v.float() for k, v in payload["state_dict"].items()})
-        init = {"file": Path(args.init).name, "hash": payload["hash"], "pretraining": payload["meta"].get("pretraining")}
+    if init_state is not None:
+        enc.load_state_dict(init_state)
     if args.resume and ckpt.exists():
         saved = torch.load(ckpt, map_location="cpu", weights_only=True)
         enc.load_state_dict(saved["net"])
@@ -166,7 +175,6 @@ def main() -> None:
         state = saved["state"]
     rng = np.random.default_rng(args.seed + state["step"])
     budget = args.minutes * 60
-    arch = {k: ARCH[k] for k in ("encoder_width", "channels")}
 
     def progress() -> float:
         return min(1.0, max(state["elapsed"] / budget, state["step"] / args.iterations if args.iterations else 0.0))
