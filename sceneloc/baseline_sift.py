@@ -9,7 +9,7 @@ Query (``SiftBaseline.localize``):
 2. Retrieval: a bag of visual words over SIFT (k-means vocabulary of the training descriptors, tf-idf
    weights, cosine similarity); the ``top_k`` most similar training images. Pose-free: it uses only pixels.
 3. 2D-3D matching: the query's descriptors against each retrieved image's descriptors that have a 3D point,
-   nearest neighbour with Lowe's ratio test (per image, so that one 3D point seen in two retrieved images does
+   exact nearest neighbour (``nearest_two``: one BLAS product per image) with Lowe's ratio test (per image, so that one 3D point seen in two retrieved images does
    not defeat the ratio test), duplicates merged.
 4. RANSAC PnP + LM refinement (``sceneloc.pnp.solve_pose``).
 """
@@ -22,6 +22,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pycolmap
+import torch
 
 from .atomic import atomic_path
 from .errors import InputError
@@ -98,6 +99,19 @@ def assign_words(x_nd: np.ndarray, centres_kd: np.ndarray, chunk: int = 65536) -
     return out
 
 
+def nearest_two(query_nd: np.ndarray, train_md: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Exact two nearest train rows (L2) of every query row: indices (n, 2) and distances (n, 2), nearest first.
+
+    One fused matrix product (torch's BLAS) and a top-2: it replaced OpenCV's BFMatcher.knnMatch, which took
+    about 0.15 s per retrieved image (1900 descriptors against a 2300-feature query, 2-core CPU).
+    """
+    q = torch.from_numpy(np.ascontiguousarray(query_nd, dtype=np.float32))
+    t = torch.from_numpy(np.ascontiguousarray(train_md, dtype=np.float32))
+    part = torch.addmm((t * t).sum(1)[None, :], q, t.T, alpha=-2.0)  # |t|^2 - 2 q.t; + |q|^2 is per row
+    vals, idx = torch.topk(part, k=2, dim=1, largest=False)  # sorted, nearest first
+    return idx.numpy(), (vals + (q * q).sum(1, keepdim=True)).clamp_min(0).sqrt().numpy()
+
+
 def bow_vector(words: np.ndarray, idf_k: np.ndarray) -> np.ndarray:
     """L2-normalised tf-idf histogram."""
     h = np.bincount(words, minlength=len(idf_k)).astype(np.float32) * idf_k
@@ -167,7 +181,6 @@ class SiftBaseline:
         self.bow = np.stack([bow_vector(w, self.idf) for w in words])
         self.max_features, self.first_octave = max_features, first_octave
         self._extractors: dict[int, pycolmap.FeatureExtractor] = {}
-        self.matcher = cv2.BFMatcher(cv2.NORM_L2)
 
     def _vocabulary(self, db, db_ids: list[int]) -> np.ndarray:
         """The map's vocabulary (retrieval.npz), learnt from a sample of its descriptors on first use."""
@@ -235,15 +248,15 @@ class SiftBaseline:
         for i in retrieved:
             if len(self.desc[i]) < 2:
                 continue
-            for m in self.matcher.knnMatch(qd, self.desc[i].astype(np.float32), k=2):
-                if len(m) < 2 or m[0].distance >= self.ratio * m[1].distance:
-                    continue
-                key = (m[0].queryIdx, int(self.point_ids[i][m[0].trainIdx]))  # one point, two retrieved views
+            idx_n2, dist_n2 = nearest_two(qd, self.desc[i])
+            for q in np.flatnonzero(dist_n2[:, 0] < self.ratio * dist_n2[:, 1]):
+                t = idx_n2[q, 0]
+                key = (int(q), int(self.point_ids[i][t]))  # one point, two retrieved views
                 if key in seen:
                     continue
                 seen.add(key)
-                uv.append(quv[m[0].queryIdx])
-                xyz.append(self.xyz[i][m[0].trainIdx])
+                uv.append(quv[q])
+                xyz.append(self.xyz[i][t])
         names = [self.names[i] for i in retrieved]
         if len(uv) < 4:
             return SiftResult("failed", None, 1000 * (time.perf_counter() - t0), len(qd), len(uv), 0, names,

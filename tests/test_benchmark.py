@@ -156,6 +156,21 @@ def sift_scene(tmp_path_factory) -> Path:
                        width=320, height=240, seed=1, progress=False)
 
 
+def test_nearest_two_matches_opencv_brute_force():
+    """The baseline's BLAS matcher finds the same two neighbours and distances as OpenCV's BFMatcher."""
+    from sceneloc.baseline_sift import nearest_two
+
+    rng = np.random.default_rng(0)
+    train = rng.integers(0, 256, (700, 128)).astype(np.uint8)  # SIFT-like uint8 rows
+    query = np.vstack([train[rng.choice(700, 50)] + rng.integers(0, 3, (50, 128)), rng.integers(0, 256, (250, 128))])
+    idx, dist = nearest_two(query.astype(np.float32), train)
+    ref = cv2.BFMatcher(cv2.NORM_L2).knnMatch(query.astype(np.float32), train.astype(np.float32), k=2)
+    assert idx.shape == dist.shape == (300, 2)
+    np.testing.assert_array_equal(idx, [[m[0].trainIdx, m[1].trainIdx] for m in ref])
+    np.testing.assert_allclose(dist, [[m[0].distance, m[1].distance] for m in ref], rtol=1e-4, atol=1e-2)
+    assert (dist[:50, 0] < 0.5 * dist[:50, 1]).all()  # the perturbed copies pass a ratio test, as they should
+
+
 def test_sift_baseline_localizes_synthetic_frames(sift_scene, tmp_path):
     pytest.importorskip("sceneloc.mapping", reason="the map stage (map_images) has not landed")
     from sceneloc.baseline_sift import SiftBaseline, map_bytes

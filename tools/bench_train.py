@@ -6,6 +6,10 @@ scores them. Writes OUT/bench_train.json, OUT/bench_train.md and OUT/bench_train
 
     python tools/bench_train.py runs/room --minutes 2 5 10 --supervision depth none --out runs/bench_train
     python tools/bench_train.py runs/room --minutes 1 2 5 10 --encoder pretrained scratch --supervision depth
+    python tools/bench_train.py runs/room --iterations 1500 --encoder finetune --supervision depth
+
+``--iterations`` budgets (instead of minutes) compare settings by what a step learns, free of the step-count
+noise of a shared machine (5-minute runs here got 1408 to 2234 steps); time each setting's steps apart.
 
 Without SCENE (or with --synthetic) it renders the default synthetic scene into OUT/synthetic first.
 """
@@ -71,6 +75,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("scene", nargs="?", help="7-Scenes-format scene (default: render the synthetic default)")
     ap.add_argument("--minutes", type=float, nargs="+", default=[2, 5, 10])
+    ap.add_argument("--iterations", type=int, nargs="+", default=None,
+                    help="iteration budgets instead of --minutes (the phases split the iterations)")
     ap.add_argument("--supervision", nargs="+", default=["depth", "none"])
     ap.add_argument("--encoder", nargs="+", default=["scratch"], help="pretrained, scratch and/or random")
     ap.add_argument("--max-test", type=int, default=150, help="test frames to localize (evenly spaced)")
@@ -95,19 +101,22 @@ def main() -> None:
         ap.error("--train-option device=...: bench_train.py trains and scores on the CPU")
     rows = []
     for enc, sup in ((e, s) for e in args.encoder for s in args.supervision):
-        for minutes in args.minutes:
-            model = out / f"model_{enc}_{sup}_{minutes:g}min.pt"
+        budgets = [(None, n) for n in args.iterations] if args.iterations else [(m, None) for m in args.minutes]
+        for minutes, iterations in budgets:
+            model = out / (f"model_{enc}_{sup}_{minutes:g}min.pt" if iterations is None else f"model_{enc}_{sup}_{iterations}it.pt")
             t0 = time.time()
-            r = train(scene_dir, model, minutes=minutes, supervision=sup, device="cpu", seed=args.seed,
-                      encoder=enc, **extra)
-            row = {"encoder": enc, "supervision": sup, "minutes": minutes, "iterations": r.iterations, "train_s": round(time.time() - t0, 1),
-                   **evaluate(model, scene, frames)}
+            r = train(scene_dir, model, minutes=minutes, iterations=iterations, supervision=sup, device="cpu",
+                      seed=args.seed, encoder=enc, **extra)
+            row = {"encoder": enc, "supervision": sup, "minutes": minutes if minutes is not None else round(r.seconds / 60, 2),
+                   "budget": f"{minutes:g} min" if iterations is None else f"{iterations} it",
+                   "iterations": r.iterations, "train_s": round(time.time() - t0, 1), **evaluate(model, scene, frames)}
             rows.append(row)
-            print(f"{enc:10s} {sup:6s} {minutes:5.1f} min  {r.iterations:6d} it  5cm/5deg {100 * row['acc_5cm_5deg']:5.1f}%  "
+            print(f"{enc:10s} {sup:6s} {row['minutes']:5.1f} min  {r.iterations:6d} it  5cm/5deg {100 * row['acc_5cm_5deg']:5.1f}%  "
                   f"median {100 * (row['median_t_m'] or np.nan):.1f} cm / {row['median_r_deg'] or np.nan:.2f} deg  "
                   f"query {row['query_ms_median']:.0f} ms", flush=True)
             (out / "bench_train.json").write_text(json.dumps(json_safe(
-                {"scene": str(scene_dir), "test_frames": len(frames), "environment": environment("cpu"), "rows": rows}), indent=2))
+                {"scene": str(scene_dir), "test_frames": len(frames), "environment": environment("cpu"),
+                 "train_options": extra, "seed": args.seed, "rows": rows}), indent=2))
     lines = ["| encoder | supervision | minutes | iterations | 2cm/2° | 5cm/5° | 10cm/10° | median cm | median ° | query ms |",
              "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
