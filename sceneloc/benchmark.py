@@ -25,6 +25,7 @@ from .errors import InputError
 from .geometry import camera_center, quat_wxyz_from_matrix
 from .benchmark_methods import MethodRun, SiftBuild, run_sceneloc, run_sift, sfm_map
 from .metrics import BUCKETS, average, frame_errors, json_safe, summarize
+from .system import cpu_threads
 
 METHODS = ("sceneloc", "sift")
 METHOD_COLOURS = {"sceneloc": (200, 90, 20), "sift": (30, 120, 230)}  # BGR: blue, orange; fixed across plots
@@ -195,20 +196,28 @@ def select_scenes(data: Path, names: list[str] | None) -> list[Path]:
     return [by_name[n] for n in names]
 
 
+# Side by side on 2 cores, sceneloc trains on one: on a CPU without native bf16 that gave 57.3% within
+# 5 cm / 5 deg after 10 minutes against 83.3% on both cores, and the run was no shorter, since the sift map
+# took 23.5 minutes on its core. With 4 or more cores sceneloc keeps most of them.
+PARALLEL_MIN_CORES = 4
+
+
 def run_benchmark(data: str | Path | None = None, out: str | Path = "runs/benchmark", scenes: list[str] | None = None,
                   methods: tuple[str, ...] = METHODS, minutes: float | None = 10.0, iterations: int | None = None,
                   poses: str = "gt", models: str | Path | None = None, device: str = "auto", sfm_mapper: str = "incremental",
                   synthetic: bool = False, frames: int = 300, width: int = 640, height: int = 480, seed: int = 0,
-                  progress: bool = True, parallel: bool = True) -> dict:
+                  progress: bool = True, parallel: bool | None = None) -> dict:
     """Run the benchmark and write its outputs into ``out``; returns the report (as in report.json).
 
     ``data`` is a dataset root or one scene; None (or ``synthetic=True``) renders the default synthetic scene.
     ``poses="sfm"`` trains both methods on an SfM map of the training images (``sfm_mapper``: incremental or
     global; no ground-truth poses used for building), aligned by sim3 to the ground-truth camera centres so
-    that scores are comparable. ``parallel``: with two or more cores, build the sift map on one core
-    while sceneloc trains on the others (``sceneloc.benchmark_methods.SiftBuild``); False runs them one
-    after the other, each with all cores.
+    that scores are comparable. ``parallel``: build the sift map on one core while sceneloc trains on the
+    others (``sceneloc.benchmark_methods.SiftBuild``); False runs them one after the other, each with all
+    cores; None (auto) runs them side by side only with at least ``PARALLEL_MIN_CORES`` cores.
     """
+    if parallel is None:
+        parallel = cpu_threads() >= PARALLEL_MIN_CORES
     methods = tuple(methods)
     unknown = [m for m in methods if m not in METHODS]
     if unknown or not methods:
@@ -343,9 +352,13 @@ def add_parser(sub) -> None:
     g.add_argument("--width", type=int, default=640)
     g.add_argument("--height", type=int, default=480)
     g.add_argument("--seed", type=int, default=0)
-    p.add_argument("--serial", action="store_true",
-                   help="build the methods one after the other (default: the sift map builds on one core while "
-                        "sceneloc trains on the others)")
+    order = p.add_mutually_exclusive_group()
+    order.add_argument("--serial", dest="parallel", action="store_false", default=argparse.SUPPRESS,
+                       help="build the methods one after the other, each with all cores (the default below "
+                            f"{PARALLEL_MIN_CORES} cores)")
+    order.add_argument("--parallel", dest="parallel", action="store_true", default=argparse.SUPPRESS,
+                       help="build the sift map on one core while sceneloc trains on the others (the default "
+                            f"with {PARALLEL_MIN_CORES} or more cores)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=run)
 
@@ -358,6 +371,6 @@ def run(args) -> int:
     run_benchmark(args.data, args.out, scenes=_split(args.scenes), methods=tuple(_split(args.methods) or ()),
                            minutes=args.minutes, iterations=args.iterations, poses=args.poses, models=args.models,
                            device=args.device, sfm_mapper=args.sfm_mapper, synthetic=args.synthetic, frames=args.frames, width=args.width,
-                           height=args.height, seed=args.seed, progress=not args.quiet, parallel=not args.serial)
+                           height=args.height, seed=args.seed, progress=not args.quiet, parallel=getattr(args, "parallel", None))
     print(Path(args.out, "report.md").read_text())
     return 0

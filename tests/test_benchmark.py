@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -211,9 +212,11 @@ def test_benchmark_end_to_end(tmp_path):
     out = tmp_path / "run"
     methods = "sceneloc,sift" if _have_mapping() else "sceneloc"
     r = _cli("benchmark", "--synthetic", "--out", str(out), "--frames", "16", "--width", "160", "--height", "120",
-             "--minutes", "0.2", "--iterations", "40", "--methods", methods, "--quiet")
+             "--minutes", "0.2", "--iterations", "40", "--methods", methods, "--quiet", "--parallel")
     assert r.returncode == 0, r.stderr[-3000:]
     report = json.loads((out / "report.json").read_text())
+    # --parallel (the default from 4 cores): the sift map was built beside the training wherever there are 2 cores
+    assert report["environment"]["parallel_build"] == (methods == "sceneloc,sift" and len(os.sched_getaffinity(0)) >= 2)
     scene_root = out / "synthetic"
     test_names = [f"seq-03/frame-{i:06d}.color.png" for i in range(16)]
     assert set(report["scenes"]) == {"synthetic"} and set(report["average"]) == set(methods.split(","))
