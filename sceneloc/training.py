@@ -276,6 +276,9 @@ def _train(scene, model_path, minutes, iterations, supervision, device, resume, 
             "training": {"iterations": state["step"], "seconds": round(state["elapsed"], 1), "batch": cfg.batch,
                          "crop": cfg.crop, "head_fraction": cfg.head_fraction, "head_warmup": warmup, "head_batch": cfg.head_batch,
                          "buffer_passes": cfg.buffer_passes,
+                         # steps per phase (head warm-up, end to end, head on buffer): on a shared machine a time
+                         # budget buys a varying number of them, which explains most of the run-to-run spread
+                         "phase_steps": list(state.get("phase_steps", [0] * len(kinds))),
                          "frames": len(ts.images), "final_loss": float(np.mean(recent["loss"])),
                          "inlier_fraction_10px": float(np.mean(recent["inl"])), "device": str(dev), "seed": cfg.seed}}
     nbytes = save_model(model_path, net.eval(), meta)
@@ -367,6 +370,7 @@ def _run_phase(kind: str, phase: int, net: SceneCoordNet, ctx: dict, state: dict
         raise
     bar.n = 1000
     bar.close()
+    state.setdefault("phase_steps", [0] * len(state["phases"]))[phase] = state["phase_step"]
     for prm in net.parameters():
         prm.requires_grad_(True)
 

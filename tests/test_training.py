@@ -239,7 +239,8 @@ def test_head_warmup_runs_head_then_end_to_end_then_head(tiny_scene, tmp_path, m
                        head_warmup=0.3, head_fraction=0.3, buffer_passes=1, **FAST)
     # 30 iterations: 9 head steps on the pretrained features, 12 end to end, 9 on the tuned features
     assert r.iterations == 30 and calls == {"batch": 12, "buffer": 2}
-    assert read_model_payload(r.model_path)["meta"]["training"]["head_warmup"] == 0.3
+    training_meta = read_model_payload(r.model_path)["meta"]["training"]
+    assert training_meta["head_warmup"] == 0.3 and training_meta["phase_steps"] == [9, 12, 9]
     with pytest.raises(InputError, match="head_warmup"):
         training.train(tiny_scene, tmp_path / "x.pt", iterations=5, head_warmup=0.6, head_fraction=0.5, **FAST)
 
