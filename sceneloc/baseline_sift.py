@@ -9,8 +9,8 @@ Query (``SiftBaseline.localize``):
 2. Retrieval: a bag of visual words over SIFT (k-means vocabulary of the training descriptors, tf-idf
    weights, cosine similarity); the ``top_k`` most similar training images. Pose-free: it uses only pixels.
 3. 2D-3D matching: the query's descriptors against each retrieved image's descriptors that have a 3D point,
-   exact nearest neighbour (``nearest_two``: one BLAS product per image) with Lowe's ratio test (per image, so that one 3D point seen in two retrieved images does
-   not defeat the ratio test), duplicates merged.
+   exact nearest neighbours (``nearest_two``: one BLAS product per image) with Lowe's ratio test (per image,
+   so that one 3D point seen in two retrieved images does not defeat the ratio test), duplicates merged.
 4. RANSAC PnP + LM refinement (``sceneloc.pnp.solve_pose``).
 """
 from __future__ import annotations

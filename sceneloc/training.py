@@ -80,6 +80,7 @@ class TrainResult:
     inlier_fraction: float  # of output cells within 10 px (640 scale) in the last steps
     bytes: int
     supervision: str
+    phase_steps: list[int]  # steps of the head warm-up, the end-to-end phase and the head on the buffer
 
 
 # --- batches ---------------------------------------------------------------------------------------
@@ -257,6 +258,7 @@ def _train(scene, model_path, minutes, iterations, supervision, device, resume, 
             raise InputError(f"{ckpt}: a checkpoint of an older sceneloc version; train again without --resume")
         net.load_state_dict(saved["net"])
         state = saved["state"]
+    state.setdefault("phase_steps", [0] * len(kinds))  # checkpoints from before phase_steps lack it
     W, H = ts.images[0].shape[1], ts.images[0].shape[0]
     ctx = {"ts": ts, "tens": ts.camera_tensors(dev), "cfg": cfg, "px": W / 640.0, "dev": dev,
            "prior_depth": cfg.prior_depth_m or ts.typical_depth()}
@@ -278,14 +280,14 @@ def _train(scene, model_path, minutes, iterations, supervision, device, resume, 
                          "buffer_passes": cfg.buffer_passes,
                          # steps per phase (head warm-up, end to end, head on buffer): on a shared machine a time
                          # budget buys a varying number of them, which explains most of the run-to-run spread
-                         "phase_steps": list(state.get("phase_steps", [0] * len(kinds))),
+                         "phase_steps": list(state["phase_steps"]),
                          "frames": len(ts.images), "final_loss": float(np.mean(recent["loss"])),
                          "inlier_fraction_10px": float(np.mean(recent["inl"])), "device": str(dev), "seed": cfg.seed}}
     nbytes = save_model(model_path, net.eval(), meta)
     ckpt.unlink(missing_ok=True)
     return TrainResult(model_path=model_path, iterations=state["step"], seconds=state["elapsed"],
                        final_loss=float(np.mean(recent["loss"])), inlier_fraction=float(np.mean(recent["inl"])),
-                       bytes=nbytes, supervision=ts.supervision)
+                       bytes=nbytes, supervision=ts.supervision, phase_steps=list(state["phase_steps"]))
 
 
 def _run_phase(kind: str, phase: int, net: SceneCoordNet, ctx: dict, state: dict, budget_s, its, ckpt: Path, saved,
@@ -370,7 +372,7 @@ def _run_phase(kind: str, phase: int, net: SceneCoordNet, ctx: dict, state: dict
         raise
     bar.n = 1000
     bar.close()
-    state.setdefault("phase_steps", [0] * len(state["phases"]))[phase] = state["phase_step"]
+    state["phase_steps"][phase] = state["phase_step"]
     for prm in net.parameters():
         prm.requires_grad_(True)
 

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import subprocess
 import sys
 from pathlib import Path
@@ -15,6 +14,7 @@ import pytest
 
 from sceneloc.geometry import invert_rigid, look_at, make_rigid, matrix_from_quat_wxyz
 from sceneloc.metrics import BUCKETS, METRIC_KEYS, accuracy, average, frame_errors, json_safe, summarize
+from sceneloc.system import cpu_threads
 
 
 def _rot_z(deg: float) -> np.ndarray:
@@ -216,7 +216,7 @@ def test_benchmark_end_to_end(tmp_path):
     assert r.returncode == 0, r.stderr[-3000:]
     report = json.loads((out / "report.json").read_text())
     # --parallel (the default from 4 cores): the sift map was built beside the training wherever there are 2 cores
-    assert report["environment"]["parallel_build"] == (methods == "sceneloc,sift" and len(os.sched_getaffinity(0)) >= 2)
+    assert report["environment"]["parallel_build"] == (methods == "sceneloc,sift" and cpu_threads() >= 2)
     scene_root = out / "synthetic"
     test_names = [f"seq-03/frame-{i:06d}.color.png" for i in range(16)]
     assert set(report["scenes"]) == {"synthetic"} and set(report["average"]) == set(methods.split(","))

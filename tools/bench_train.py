@@ -26,7 +26,6 @@ from sceneloc.benchmark import environment
 from sceneloc.data import load_scene
 from sceneloc.localize import Localizer
 from sceneloc.metrics import frame_errors, json_safe, summarize
-from sceneloc.model import read_model_payload
 from sceneloc.plots import PALETTE, Axes, write_png
 from sceneloc.synth import synth_scene
 from sceneloc.training import train
@@ -108,13 +107,12 @@ def main() -> None:
             t0 = time.time()
             r = train(scene_dir, model, minutes=minutes, iterations=iterations, supervision=sup, device="cpu",
                       seed=args.seed, encoder=enc, **extra)
-            phase_steps = read_model_payload(model)["meta"]["training"].get("phase_steps")
             row = {"encoder": enc, "supervision": sup, "minutes": minutes if minutes is not None else round(r.seconds / 60, 2),
-                   "phase_steps": phase_steps,
+                   "phase_steps": r.phase_steps,
                    "budget": f"{minutes:g} min" if iterations is None else f"{iterations} it",
                    "iterations": r.iterations, "train_s": round(time.time() - t0, 1), **evaluate(model, scene, frames)}
             rows.append(row)
-            print(f"{enc:10s} {sup:6s} {row['minutes']:5.1f} min  {r.iterations:6d} it {phase_steps}  5cm/5deg {100 * row['acc_5cm_5deg']:5.1f}%  "
+            print(f"{enc:10s} {sup:6s} {row['minutes']:5.1f} min  {r.iterations:6d} it {r.phase_steps}  5cm/5deg {100 * row['acc_5cm_5deg']:5.1f}%  "
                   f"median {100 * (row['median_t_m'] or np.nan):.1f} cm / {row['median_r_deg'] or np.nan:.2f} deg  "
                   f"query {row['query_ms_median']:.0f} ms", flush=True)
             (out / "bench_train.json").write_text(json.dumps(json_safe(
