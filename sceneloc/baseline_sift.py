@@ -132,8 +132,10 @@ class SiftBaseline:
     """SIFT + retrieval + 2D-3D matching + RANSAC PnP, loaded from a map folder (see module docstring)."""
 
     def __init__(self, map_dir: str | Path, top_k: int = 5, ratio: float = 0.8, threshold_px: float = 8.0,
-                 max_features: int = 8192, first_octave: int = -1):
+                 max_features: int = 8192, first_octave: int | None = None):
         self.map_dir = Path(map_dir)
+        if first_octave is None:  # the map's own (map.json), so that query and map features are alike
+            first_octave = _map_options(self.map_dir).get("first_octave", -1)
         self.top_k, self.ratio, self.threshold_px = top_k, ratio, threshold_px
         db_path, sfm_path = self.map_dir / "database.db", self.map_dir / "sfm"
         for p in (db_path, sfm_path):
@@ -200,14 +202,17 @@ class SiftBaseline:
         return vocab
 
     @classmethod
-    def build(cls, scene, out_dir: str | Path, progress: bool = True, **kwargs) -> tuple["SiftBaseline", float]:
-        """Extract, triangulate from the scene's training poses and index; returns (baseline, build seconds)."""
+    def build(cls, scene, out_dir: str | Path, progress: bool = True, first_octave: int = -1,
+              pose_neighbours: int = 15, **kwargs) -> tuple["SiftBaseline", float]:
+        """Extract, triangulate from the scene's training poses and index; returns (baseline, build seconds).
+        ``first_octave`` and ``pose_neighbours`` go to ``map_images``; queries use the map's first octave."""
         from .mapping import map_images  # the map stage: imported here so the benchmark runs without it for sceneloc
 
         out_dir = Path(out_dir)
         t0 = time.perf_counter()
         if not ((out_dir / "sfm").exists() and (out_dir / "database.db").exists()):
-            map_images(scene.root, out_dir, poses_from=scene.root, progress=progress)
+            map_images(scene.root, out_dir, poses_from=scene.root, first_octave=first_octave,
+                       pose_neighbours=pose_neighbours, progress=progress)
         baseline = cls(out_dir, **kwargs)  # builds retrieval.npz on first load
         return baseline, time.perf_counter() - t0
 
@@ -266,6 +271,16 @@ class SiftBaseline:
         if not res.ok:
             return SiftResult("failed", None, ms, len(qd), len(uv), res.num_inliers, names, res.reason)
         return SiftResult("ok", res.cam_from_world, ms, len(qd), len(uv), res.num_inliers, names)
+
+
+def _map_options(map_dir: Path) -> dict:
+    """The ``options`` of a map folder's map.json ({} where there is none, e.g. a bare COLMAP folder)."""
+    import json
+
+    try:
+        return dict(json.loads((map_dir / "map.json").read_text()).get("options") or {})
+    except (OSError, ValueError, AttributeError):
+        return {}
 
 
 def _save_npz(path: Path, **arrays) -> None:

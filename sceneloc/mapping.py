@@ -82,13 +82,16 @@ class MapData:
 
 def map_images(images: str | Path, out: str | Path, *, camera_model: str | None = None, focal: float | None = None,
                intrinsics: tuple[float, float, float, float] | None = None, single_camera: bool = True,
-               matcher: str = "auto", max_image_size: int = 1600, max_features: int = 8192, mapper: str = "incremental",
-               align_to: str | Path | None = None, poses_from: str | Path | None = None,
-               min_registered: float = 0.8, progress: bool = True, verbose: bool = False) -> MapResult:
+               matcher: str = "auto", max_image_size: int = 1600, max_features: int = 8192, first_octave: int = -1,
+               mapper: str = "incremental", align_to: str | Path | None = None, poses_from: str | Path | None = None,
+               pose_neighbours: int = 15, min_registered: float = 0.8, progress: bool = True,
+               verbose: bool = False) -> MapResult:
     """Build a map (see module docstring) from a folder of images or a 7-Scenes-format scene's training split.
 
     ``poses_from`` skips pose estimation: points are triangulated from the scene's poses and K (the map is then
     in the scene's frame and units). ``align_to`` moves an SfM map into a scene's frame (robust sim3).
+    ``first_octave``: SIFT's first octave (-1, COLMAP's default, upsamples 2x; 0 is about 3x faster).
+    ``pose_neighbours``: with known poses, how many nearby cameras each image is matched with.
     Raises InputError for bad input and for a set where fewer than ``min_registered`` of the images register.
     """
     import pycolmap
@@ -97,13 +100,14 @@ def map_images(images: str | Path, out: str | Path, *, camera_model: str | None 
     pycolmap.logging.minloglevel = 0 if verbose else 2  # COLMAP's INFO lines would bury the status lines
     try:
         return _map_images(Path(images), Path(out), camera_model, focal, intrinsics, single_camera, matcher,
-                           max_image_size, max_features, mapper, align_to, poses_from, min_registered, progress)
+                           max_image_size, max_features, first_octave, mapper, align_to, poses_from, pose_neighbours,
+                           min_registered, progress)
     finally:
         pycolmap.logging.minloglevel = level
 
 
 def _map_images(images, out, camera_model, focal, intrinsics, single_camera, matcher, max_image_size, max_features,
-                mapper, align_to, poses_from, min_registered, progress) -> MapResult:
+                first_octave, mapper, align_to, poses_from, pose_neighbours, min_registered, progress) -> MapResult:
     from . import mapping_sfm as sfm
     from .data import is_scene_folder, load_scene
 
@@ -115,6 +119,10 @@ def _map_images(images, out, camera_model, focal, intrinsics, single_camera, mat
         raise InputError(f"--mapper {mapper}: unknown (incremental or global)")
     if focal is not None and intrinsics is not None:
         raise InputError("--focal and --intrinsics exclude each other")
+    if first_octave not in (-1, 0, 1):
+        raise InputError(f"--first-octave {first_octave}: must be -1, 0 or 1")
+    if pose_neighbours < 1:
+        raise InputError(f"--pose-neighbours {pose_neighbours}: must be at least 1")
     timings: dict[str, float] = {}
     t_start, cpu_start = time.perf_counter(), time.process_time()
 
@@ -147,7 +155,8 @@ def _map_images(images, out, camera_model, focal, intrinsics, single_camera, mat
     stages = _read_json(stages_path) or {}
     feature_key = _fingerprint({"names": image_list.names, "sizes": image_list.sizes, "root": str(image_list.root.resolve()),
                                 "model": camera_model, "params": params, "single": single_camera,
-                                "max_size": max_image_size, "max_features": max_features})
+                                "max_size": max_image_size, "max_features": max_features,
+                                **({"first_octave": first_octave} if first_octave != -1 else {})})
     if stages.get("features") == feature_key and db_path.exists():
         status("[1/4] features: reusing the database")
     else:
@@ -155,7 +164,8 @@ def _map_images(images, out, camera_model, focal, intrinsics, single_camera, mat
         for p in (tmp_db, stages_path, db_path, out / "vocab_tree.bin"):
             p.unlink(missing_ok=True)
         with _timed(timings, "extract"):
-            sfm.extract(tmp_db, image_list, camera_model, params, single_camera, max_image_size, max_features)
+            sfm.extract(tmp_db, image_list, camera_model, params, single_camera, max_image_size, max_features,
+                        first_octave)
         os.replace(tmp_db, db_path)
         stages = {"features": feature_key, "matches": []}
         _write_json(stages_path, stages)
@@ -166,12 +176,13 @@ def _map_images(images, out, camera_model, focal, intrinsics, single_camera, mat
 
     # Stage 2: matching; each matcher that completed is recorded and not run again.
     chosen = sfm.choose_matcher(matcher, n, poses_known=known is not None)
-    if chosen in stages.get("matches", []):
+    stage_key = f"poses:{pose_neighbours}" if chosen == "poses" else chosen  # other neighbours: other pairs
+    if stage_key in stages.get("matches", []):
         status(f"[2/4] {chosen} matching: reusing the database")
     else:
         with _timed(timings, "match"):
-            ran, _ = sfm.match(db_path, chosen, n, out / "vocab_tree.bin", known)
-        stages["matches"] = sorted(set(stages.get("matches", [])) | {chosen, ran})
+            ran, _ = sfm.match(db_path, chosen, n, out / "vocab_tree.bin", known, pose_neighbours)
+        stages["matches"] = sorted(set(stages.get("matches", [])) | {stage_key, ran if ran != "poses" else stage_key})
         _write_json(stages_path, stages)
     counts = sfm.database_counts(db_path)
     status(f"      matches: {counts['verified_pairs']} verified image pairs")
@@ -218,6 +229,8 @@ def _map_images(images, out, camera_model, focal, intrinsics, single_camera, mat
         doc = map_document(rec, train_rec, image_list, undist_dir, db_path, alignment, timings, log,
                            options={"camera_model": camera_model, "camera_params": params, "single_camera": single_camera,
                                     "matcher": chosen, "max_image_size": max_image_size, "max_features": max_features,
+                                    "first_octave": first_octave,
+                                    "pose_neighbours": pose_neighbours if chosen == "poses" else None,
                                     "mapper": "known poses" if known is not None else mapper,
                                     "fixed_intrinsics": fixed, "align_to": str(align_to) if align_to else None,
                                     "poses_from": str(poses_from) if poses_from else None,
@@ -406,10 +419,14 @@ def add_parser(sub) -> None:
                         "or sequential with loop detection")
     p.add_argument("--max-image-size", type=int, default=1600, help="longest side for feature extraction")
     p.add_argument("--max-features", type=int, default=8192, help="SIFT detections per image at most (COLMAP may add a second orientation to each)")
+    p.add_argument("--first-octave", type=int, default=-1, choices=[-1, 0, 1],
+                   help="SIFT's first octave: -1 (COLMAP's default) upsamples 2x, 0 (hloc's) is about 3x faster")
     p.add_argument("--mapper", default="incremental", choices=["incremental", "global"])
     p.add_argument("--align-to", default=None, metavar="SCENE", help="move the map into this scene's frame (robust sim3 on camera centres, rotation from orientations)")
     p.add_argument("--poses-from", default=None, metavar="SCENE",
                    help="skip pose estimation: triangulate from this scene's poses and K")
+    p.add_argument("--pose-neighbours", type=int, default=15,
+                   help="with --poses-from: match each image with this many nearby cameras")
     p.add_argument("--min-registered", type=float, default=0.8, help="fail below this fraction of registered images")
     p.set_defaults(func=run)
 
@@ -417,7 +434,8 @@ def add_parser(sub) -> None:
 def run(args) -> int:
     r = map_images(args.images, args.out, camera_model=args.camera_model, focal=args.focal, intrinsics=args.intrinsics,
                    single_camera=args.single_camera, matcher=args.matcher, max_image_size=args.max_image_size,
-                   max_features=args.max_features,
+                   max_features=args.max_features, first_octave=args.first_octave,
+                   pose_neighbours=args.pose_neighbours,
                    mapper=args.mapper, align_to=args.align_to, poses_from=args.poses_from,
                    min_registered=args.min_registered, verbose=getattr(args, "verbose", False))
     return 0 if r.registered else 2

@@ -142,14 +142,16 @@ def check_camera_model(model: str) -> str:
 # --- features and matching -----------------------------------------------------------------------
 
 def extract(db_path: Path, images: ImageList, model: str, params: str, single_camera: bool,
-            max_image_size: int, max_features: int = 8192) -> float:
-    """SIFT on the CPU into a new database; returns seconds."""
+            max_image_size: int, max_features: int = 8192, first_octave: int = -1) -> float:
+    """SIFT on the CPU into a new database; returns seconds. ``first_octave`` -1 (COLMAP's default) detects on
+    a 2x upsampled image; 0 (hloc's setting) starts at the image's own size, about 3x faster."""
     reader = pycolmap.ImageReaderOptions()
     reader.camera_model = model
     reader.camera_params = params
     extraction = pycolmap.FeatureExtractionOptions()
     extraction.max_image_size = int(max_image_size)
     extraction.sift.max_num_features = int(max_features)
+    extraction.sift.first_octave = int(first_octave)
     extraction.num_threads = cpu_threads()
     mode = pycolmap.CameraMode.SINGLE if single_camera else pycolmap.CameraMode.PER_IMAGE
     status(f"[1/4] SIFT features of {len(images.names)} images (max size {max_image_size} px) ...")
@@ -224,7 +226,7 @@ def build_vocab_tree(db_path: Path, tree_path: Path, max_descriptors: int = 30_0
 
 
 def match(db_path: Path, matcher: str, n_images: int, tree_path: Path,
-          known: dict[str, np.ndarray] | None = None) -> tuple[str, float]:
+          known: dict[str, np.ndarray] | None = None, pose_neighbours: int = 15) -> tuple[str, float]:
     """Match features into the database; returns (what ran, seconds). Pairs matched before are skipped."""
     options = pycolmap.FeatureMatchingOptions()
     options.num_threads = cpu_threads()
@@ -261,7 +263,7 @@ def match(db_path: Path, matcher: str, n_images: int, tree_path: Path,
         pycolmap.match_vocabtree(db_path, matching_options=options, pairing_options=pairing,
                                  device=pycolmap.Device.cpu)
     elif matcher == "poses":
-        pairs = pose_pairs(known)
+        pairs = pose_pairs(known, neighbours=pose_neighbours)
         pair_file = tree_path.with_name("pairs_from_poses.txt")
         pair_file.write_text("".join(f"{a} {b}\n" for a, b in pairs))
         status(f"[2/4] matching {len(pairs)} pairs of nearby cameras with similar view directions ...")

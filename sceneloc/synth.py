@@ -20,12 +20,18 @@ import numpy as np
 import trimesh
 from tqdm import tqdm
 
+try:
+    import embreex  # noqa: F401 - trimesh's embree binding (a dependency on x86_64)
+    _HAS_EMBREEX = True
+except ImportError:
+    _HAS_EMBREEX = False
+
 from .data import write_matrix
 from .errors import InputError
 from .geometry import intrinsics_matrix, invert_rigid, look_at
 from .system import cpu_threads
 
-GENERATOR_VERSION = 1
+GENERATOR_VERSION = 2  # 2: embree queried directly (edge pixels may pick the other face)
 TEXEL_M = 0.004  # texture resolution: about 2 px per texel at 1 m for a 640x480, f=525 camera
 
 
@@ -43,14 +49,55 @@ class Room:
     lights: np.ndarray  # (L, 4) position xyz and intensity
     ambient: float
     extent: np.ndarray  # (3,) room size in metres
-    _intersector: object = field(default=None, repr=False)
+    _caster: object = field(default=None, repr=False)
+    _normals32: np.ndarray | None = field(default=None, repr=False)
 
     @property
-    def intersector(self):
-        if self._intersector is None:
-            self._intersector = trimesh.ray.ray_pyembree.RayMeshIntersector(self.mesh) \
-                if trimesh.ray.has_embree else trimesh.ray.ray_triangle.RayMeshIntersector(self.mesh)
-        return self._intersector
+    def face_normals32(self) -> np.ndarray:
+        """(F, 3) float32 unit normals of the faces."""
+        if self._normals32 is None:
+            self._normals32 = np.asarray(self.mesh.face_normals, np.float32)
+        return self._normals32
+
+    def first_hits(self, origin: np.ndarray, rays_n3: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The first face each ray ``origin + t * ray`` hits (-1: none) and its ``t`` (float32; any ray length).
+
+        With embree (embreex, which trimesh uses too) the scene is queried directly, which returns ``t`` with
+        the hit and skips trimesh's unit-length copies of the rays; without it, trimesh's pure-numpy caster.
+        """
+        if self._caster is None:
+            self._caster = _EmbreeCaster(self.mesh) if _HAS_EMBREEX else \
+                trimesh.ray.ray_triangle.RayMeshIntersector(self.mesh)
+        if isinstance(self._caster, _EmbreeCaster):
+            return self._caster.run(origin, rays_n3)
+        tri = self._caster.intersects_first(np.broadcast_to(origin, rays_n3.shape), rays_n3)
+        t = np.zeros(len(tri), np.float32)
+        hit = tri >= 0
+        n = self.mesh.face_normals[tri[hit]]
+        denom = np.einsum("ij,ij->i", n, rays_n3[hit])
+        t[hit] = np.einsum("ij,ij->i", n, self.mesh.triangles[tri[hit], 0] - origin) / \
+            np.where(np.abs(denom) < 1e-12, 1e-12, denom)
+        return tri, t
+
+
+class _EmbreeCaster:
+    """An embree scene of a mesh, its vertices shifted to their centre for float32 precision."""
+
+    def __init__(self, mesh: trimesh.Trimesh):
+        from embreex import rtcore_scene
+        from embreex.mesh_construction import TriangleMesh
+
+        self.centre = np.asarray(mesh.bounds.mean(axis=0), np.float64)
+        self.scene = rtcore_scene.EmbreeScene()
+        TriangleMesh(scene=self.scene, vertices=(np.asarray(mesh.vertices) - self.centre).astype(np.float32),
+                     indices=np.asarray(mesh.faces).astype(np.int32))
+
+    def run(self, origin: np.ndarray, rays_n3: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        o = np.broadcast_to((np.asarray(origin, np.float64) - self.centre).astype(np.float32), rays_n3.shape)
+        res = self.scene.run(np.ascontiguousarray(o), np.ascontiguousarray(rays_n3, np.float32), output=1)
+        tri = res["primID"].astype(np.int64)
+        tri[res["geomID"] < 0] = -1
+        return tri, res["tfar"]
 
 
 # --- textures --------------------------------------------------------------------------------------
@@ -200,23 +247,18 @@ def _texture_room(rng, parts: list[trimesh.Trimesh], extent: np.ndarray) -> Room
 def render(room: Room, K: np.ndarray, cam_from_world: np.ndarray, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
     """RGB uint8 (h, w, 3) and depth float32 metres along z (h, w; 0 where no surface)."""
     world_from_cam = invert_rigid(cam_from_world)
-    R, c = world_from_cam[:3, :3], world_from_cam[:3, 3]
-    rays_cam = _camera_rays(K, width, height)  # z = 1
-    # elementwise rather than a BLAS matmul: BLAS threads spin and slow rendering on a busy machine
-    rays = rays_cam[:, :1] * R[:, 0] + rays_cam[:, 1:2] * R[:, 1] + rays_cam[:, 2:] * R[:, 2]
-    tri = room.intersector.intersects_first(np.broadcast_to(c, rays.shape), rays)
+    c = world_from_cam[:3, 3]
+    # cv2.transform rather than a BLAS matmul: BLAS threads spin and slow rendering on a busy machine
+    rays = cv2.transform(_camera_rays(K, width, height)[:, None, :], world_from_cam[:3, :3].astype(np.float32))[:, 0]
+    tri, z = room.first_hits(c, rays)  # rays have z = 1 in the camera, so the ray parameter is the depth
     hit = tri >= 0
     rgb = np.zeros((height * width, 3), np.float32)
     depth = np.zeros(height * width, np.float32)
-    tri, d = tri[hit], rays[hit]
-    n = room.mesh.face_normals[tri]
-    p0 = room.mesh.triangles[tri, 0]
-    denom = np.einsum("ij,ij->i", n, d)
-    z = np.einsum("ij,ij->i", n, p0 - c) / np.where(np.abs(denom) < 1e-12, 1e-12, denom)  # rays have z=1 in camera
-    p = c + d * z[:, None]
+    tri, z = tri[hit], z[hit]
+    p = rays[hit] * z[:, None] + c.astype(np.float32)
     depth[hit] = z
-    rgb[hit] = _albedo(room, room.face_region[tri], p) * _shading(room, n, p)[:, None]
-    img = np.clip(rgb, 0, 1) ** (1 / 1.8) * 255
+    rgb[hit] = _albedo(room, room.face_region[tri], p) * _shading(room, room.face_normals32[tri], p)[:, None]
+    img = cv2.pow(np.clip(rgb, 0, 1), 1 / 1.8) * 255
     return img.reshape(height, width, 3).astype(np.uint8), depth.reshape(height, width)
 
 
@@ -226,7 +268,7 @@ def _camera_rays_cached(K_key: tuple, width: int, height: int) -> np.ndarray:
     u, v = np.meshgrid(np.arange(width, dtype=np.float64) + 0.5, np.arange(height, dtype=np.float64) + 0.5)
     x = (u - K[0, 2] - K[0, 1] * (v - K[1, 2]) / K[1, 1]) / K[0, 0]
     y = (v - K[1, 2]) / K[1, 1]
-    rays = np.stack([x, y, np.ones_like(u)], -1).reshape(-1, 3)
+    rays = np.stack([x, y, np.ones_like(u)], -1).reshape(-1, 3).astype(np.float32)
     rays.setflags(write=False)
     return rays
 
@@ -237,22 +279,27 @@ def _camera_rays(K: np.ndarray, width: int, height: int) -> np.ndarray:
 
 
 def _albedo(room: Room, region: np.ndarray, p: np.ndarray) -> np.ndarray:
-    ax = room.region_axes[region]
-    uv = (np.take_along_axis(p, ax, 1) - room.region_origin[region]) / TEXEL_M
-    h, w = room.region_shape[region, 0], room.region_shape[region, 1]
+    """Bilinear albedo (N, 3) of points ``p`` on faces of ``region``. np.take, not fancy indexing: it gathers
+    rows about 3x faster, and these gathers are most of a frame's shading."""
+    take = np.take
+    uv = (np.take_along_axis(p, take(room.region_axes, region, axis=0), 1) - take(room.region_origin, region, axis=0)) \
+        / TEXEL_M
+    h, w = take(room.region_shape[:, 0], region), take(room.region_shape[:, 1], region)
     u = np.clip(uv[:, 0], 0, w - 1.001)
     v = np.clip(uv[:, 1], 0, h - 1.001)
     u0, v0 = np.floor(u).astype(np.int64), np.floor(v).astype(np.int64)
     fu, fv = (u - u0)[:, None].astype(np.float32), (v - v0)[:, None].astype(np.float32)
-    i00 = room.region_offset[region] + v0 * w + u0
+    i00 = take(room.region_offset, region) + v0 * w + u0
     a = room.atlas
-    return (a[i00] * (1 - fu) + a[i00 + 1] * fu) * (1 - fv) + (a[i00 + w] * (1 - fu) + a[i00 + w + 1] * fu) * fv
+    top = take(a, i00, axis=0) * (1 - fu) + take(a, i00 + 1, axis=0) * fu
+    bottom = take(a, i00 + w, axis=0) * (1 - fu) + take(a, i00 + w + 1, axis=0) * fu
+    return top * (1 - fv) + bottom * fv
 
 
 def _shading(room: Room, n: np.ndarray, p: np.ndarray) -> np.ndarray:
     s = np.full(len(p), room.ambient, np.float32)
     for lx, ly, lz, power in room.lights:
-        L = np.array([lx, ly, lz]) - p
+        L = np.array([lx, ly, lz], np.float32) - p
         dist2 = np.einsum("ij,ij->i", L, L)
         cos = np.abs(np.einsum("ij,ij->i", n, L)) / np.sqrt(dist2)  # two-sided: normals of the room point out
         s += (power * cos / (1 + 0.1 * dist2)).astype(np.float32)

@@ -153,7 +153,9 @@ def test_pose_line_round_trip(tmp_path):
 def sift_scene(tmp_path_factory) -> Path:
     from sceneloc.synth import synth_scene
 
-    return synth_scene(tmp_path_factory.mktemp("sift") / "room", frames=16, train_seqs=2, test_seqs=1,
+    # 20 frames a sequence: with 16 (32 training views) GLOMAP split or bent the map in 7 of 12 runs here
+    # (half the cameras ~5-40 cm off after the sim3), with 20 in none of 10 (every camera within ~1 cm).
+    return synth_scene(tmp_path_factory.mktemp("sift") / "room", frames=20, train_seqs=2, test_seqs=1,
                        width=320, height=240, seed=1, progress=False)
 
 
@@ -282,11 +284,11 @@ def test_benchmark_with_sfm_poses(sift_scene, tmp_path):
     assert report["config"]["poses"] == "sfm" and any("sim3" in n for n in report["notes"])
     map_json = tmp_path / "run" / "work" / "room" / "sfm_map" / "map.json"
     alignment = json.loads(map_json.read_text())["alignment"]
-    # SfM of 32 sparse views varies from run to run (GLOMAP with threads: in about 1 run in 8 half the cameras
-    # end up ~40 cm off). Query errors are then bounded by the map's own error after the sim3, not by a fixed
-    # figure; a missing or wrong alignment (scale ~0.2, other frame) gives errors of metres either way.
+    # SfM of few views can still vary from run to run (GLOMAP with threads, see sift_scene). Query errors are
+    # then bounded by the map's own error after the sim3, not by a fixed figure; a missing or wrong alignment
+    # (scale ~0.2, other frame) gives errors of metres either way.
     map_err_m = alignment["center_error_m"]["median"]
-    assert entry["frames"] == 16 and entry["localized"] >= 12, entry
+    assert entry["frames"] == 20 and entry["localized"] >= 14, entry
     assert entry["median_t_m"] < 2 * map_err_m + 0.05, (entry, map_err_m)
     if alignment["inliers"] >= 0.9 * alignment["matched_images"]:  # a good map: most queries within 10 cm
         assert entry["acc_10cm_10deg"] >= 0.5, entry

@@ -141,6 +141,26 @@ def test_poses_from_keeps_poses_and_triangulates_precisely(short_scene, tmp_path
     assert (out / "pairs_from_poses.txt").is_file() and r3.num_points >= 0.8 * r.num_points
     assert np.percentile(reprojection_errors(load_map(out)), 95) < 1.0
 
+    # SIFT from the image's own size (first octave 0, hloc's setting) and fewer pose pairs: new features and
+    # pairs (not the database's), recorded in map.json; points as precise; the baseline's queries follow.
+    from sceneloc.baseline_sift import SiftBaseline
+    from sceneloc.errors import InputError
+    from sceneloc.mapping_sfm import database_counts
+
+    n_pairs = len((out / "pairs_from_poses.txt").read_text().splitlines())
+    keypoints = database_counts(out / "database.db")["keypoints"]
+    r4 = map_images(short_scene, out, poses_from=short_scene, matcher="poses", first_octave=0, pose_neighbours=3,
+                    progress=False)
+    assert "extract" in r4.timings_s and "match" in r4.timings_s
+    m4 = load_map(out)
+    assert m4.meta["options"]["first_octave"] == 0 and m4.meta["options"]["pose_neighbours"] == 3
+    assert len((out / "pairs_from_poses.txt").read_text().splitlines()) < n_pairs
+    assert database_counts(out / "database.db")["keypoints"] < keypoints  # no upsampled octave: fewer detections
+    assert np.percentile(reprojection_errors(m4), 95) < 1.0
+    assert SiftBaseline(out).first_octave == 0
+    with pytest.raises(InputError, match="first-octave"):
+        map_images(short_scene, out, poses_from=short_scene, first_octave=2, progress=False)
+
 
 @pytest.mark.skipif(not LUND.is_dir(), reason="../shared/data/lund is absent")
 def test_real_photos_register(tmp_path):

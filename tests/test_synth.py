@@ -72,3 +72,24 @@ def test_parallel_rendering_gives_the_same_scene(tmp_path):
         ia, ib = (cv2.imread(str(p / name), cv2.IMREAD_UNCHANGED) for p in (a, b))
         assert ia is not None and ia.any() and np.array_equal(ia, ib), name
     assert (a / "seq-02/frame-000029.pose.txt").read_text() == (b / "seq-02/frame-000029.pose.txt").read_text()
+
+
+def test_embree_and_numpy_ray_casters_agree():
+    """The renderer's embree path (hit and depth from one embree query) against trimesh's pure-numpy caster."""
+    from sceneloc import synth
+    from sceneloc.geometry import intrinsics_matrix, invert_rigid
+
+    if not synth._HAS_EMBREEX:
+        pytest.skip("embreex is not installed: the renderer uses the numpy caster only")
+    room = synth.make_room(0)
+    K = intrinsics_matrix(52.5, 52.5, 32, 24)
+    cam_from_world = invert_rigid(synth.make_trajectory(1, 5, room)[2])
+    rgb_e, depth_e = synth.render(room, K, cam_from_world, 64, 48)
+    numpy_room = synth.make_room(0)
+    numpy_room._caster = synth.trimesh.ray.ray_triangle.RayMeshIntersector(numpy_room.mesh)
+    rgb_n, depth_n = synth.render(numpy_room, K, cam_from_world, 64, 48)
+    both = (depth_e > 0) & (depth_n > 0)
+    assert both.mean() > 0.98 and ((depth_e > 0) == (depth_n > 0)).mean() > 0.99
+    assert np.median(np.abs(depth_e - depth_n)[both]) < 1e-5  # metres: the same surface, float32 precision
+    same = (np.abs(rgb_e.astype(int) - rgb_n).max(-1) <= 2).mean()
+    assert same > 0.97  # faces that meet at an edge may be picked differently by the two casters
