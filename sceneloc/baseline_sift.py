@@ -51,10 +51,10 @@ class SiftResult:
 def extraction_options(max_features: int = 8192, first_octave: int = -1) -> pycolmap.FeatureExtractionOptions:
     """The SIFT options of the query extractor: the map's (pycolmap defaults, as sceneloc.mapping uses them).
 
-    ``first_octave`` -1 (COLMAP's default) starts from a 2x upsampled image, like the map. Starting at the
-    original resolution (0) makes a 640x480 query about 3x faster, but on the default synthetic scene it
-    left a third of the query's features and 26 of 300 test frames failed (bad retrieval), 20 of which -1
-    localizes; so the default stays -1.
+    ``first_octave`` -1 (COLMAP's default) starts from a 2x upsampled image; 0 from the image itself, about 3x
+    faster. Query and map must agree: a query at 0 against a map at -1 kept a third of the query's features,
+    and 26 of 300 test frames of the default synthetic scene failed (bad retrieval). ``SiftBaseline`` therefore
+    takes the octave from the map's map.json.
     """
     opts = pycolmap.FeatureExtractionOptions()
     opts.max_image_size = 1600  # as sceneloc.mapping extracts the map's features

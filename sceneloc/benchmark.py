@@ -23,7 +23,7 @@ from .atomic import write_text_atomic
 from .data import Scene, list_scenes, load_scene
 from .errors import InputError
 from .geometry import camera_center, quat_wxyz_from_matrix
-from .benchmark_methods import MethodRun, SiftBuild, run_sceneloc, run_sift, sfm_map
+from .benchmark_methods import MethodRun, SiftBuild, run_sceneloc, run_sift, sfm_map, sift_map_options
 from .metrics import BUCKETS, average, frame_errors, json_safe, summarize
 from .system import cpu_threads
 
@@ -243,7 +243,7 @@ def run_benchmark(data: str | Path | None = None, out: str | Path = "runs/benchm
     report: dict = {"version": REPORT_VERSION, "config": {
         "data": str(data), "scenes": [p.name for p in scene_paths], "methods": list(methods), "poses": poses,
         "minutes": minutes, "iterations": iterations, "models": str(models) if models else None, "device": device,
-        "sfm_mapper": sfm_mapper if poses == "sfm" else None},
+        "sfm_mapper": sfm_mapper if poses == "sfm" else None, "sift_map": {}},
         "scenes": {}, "average": {}, "environment": env, "notes": [], "plots": [], "timings_s": timings}
     parallel_used = False
     for path in scene_paths:
@@ -273,6 +273,7 @@ def run_benchmark(data: str | Path | None = None, out: str | Path = "runs/benchm
         sift_dir = scene_work / "sift_map"
         if "sift" in methods and poses == "gt":
             shutil.rmtree(sift_dir, ignore_errors=True)  # a fresh build, so its time is measured
+            report["config"]["sift_map"][scene.name] = sift_map_options(scene)
         # the sift map builds on one core while sceneloc trains on the others (queries still run alone)
         side = SiftBuild(scene, sift_dir) if (parallel and trains and "sift" in methods and poses == "gt"
                                               and SiftBuild.possible()) else None

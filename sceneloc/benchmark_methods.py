@@ -90,6 +90,20 @@ def _model_meta(path: Path) -> dict:
         return {}
 
 
+def sift_map_options(scene: Scene) -> dict:
+    """The sift baseline's ``map_images`` options for a scene (its queries then use the same first octave).
+
+    From 640x480 up, SIFT starts at each image's own size (first octave 0, hloc's setting) instead of COLMAP's
+    2x upsampled start. On the default synthetic room (600 training and 300 test frames at 640x480, 2 cores,
+    2026-12-17) the baseline then localized 300 of 300 test frames (all within 2 cm / 2 deg, median 0.08 cm)
+    where COLMAP's default localized 294 (98.0%, median 0.03 cm), and built its map in 196 s instead of 691
+    and answered in 323 ms instead of 1112. Smaller images keep the upsampled octave: at 160x120 the first
+    octave 0 left so few features that 3 of 16 test frames localized. 8 nearby cameras are matched per image
+    (``sceneloc map`` uses 15): with 15 the same accuracy took 266 s.
+    """
+    return {"first_octave": 0 if scene.width * scene.height >= 640 * 480 else -1, "pose_neighbours": 8}
+
+
 def run_sift(scene: Scene, map_dir: Path, prebuilt: bool, progress: bool, extra_build_s: float = 0.0) -> MethodRun:
     """``prebuilt``: map_dir already holds a map (``--poses sfm``, or built by ``SiftBuild``); its build time
     is then ``extra_build_s`` plus loading it."""
@@ -97,7 +111,8 @@ def run_sift(scene: Scene, map_dir: Path, prebuilt: bool, progress: bool, extra_
 
     run = MethodRun("sift")
     t0 = time.perf_counter()
-    baseline = SiftBaseline(map_dir) if prebuilt else SiftBaseline.build(scene, map_dir, progress=progress)[0]
+    baseline = SiftBaseline(map_dir) if prebuilt else SiftBaseline.build(scene, map_dir, progress=progress,
+                                                                         **sift_map_options(scene))[0]
     run.build_s = time.perf_counter() - t0 + extra_build_s
     run.map_bytes = baseline.query_bytes()  # what a query needs, not the whole database (all keypoints)
 
@@ -126,7 +141,8 @@ def _build_sift_child(scene_root: str, map_dir: str, cores: set[int], conn) -> N
         os.sched_setaffinity(0, cores)  # pycolmap then uses as many threads as cores here (cpu_threads)
         from .baseline_sift import SiftBaseline
 
-        conn.send(("ok", SiftBaseline.build(load_scene(scene_root), map_dir, progress=False)[1]))
+        scene = load_scene(scene_root)
+        conn.send(("ok", SiftBaseline.build(scene, map_dir, progress=False, **sift_map_options(scene))[1]))
     except BaseException as e:  # noqa: BLE001 - reported by the parent, with the file the message names
         conn.send(("error", f"{type(e).__name__}: {e}" if not isinstance(e, InputError) else str(e)))
     finally:

@@ -219,6 +219,10 @@ def test_benchmark_end_to_end(tmp_path):
     report = json.loads((out / "report.json").read_text())
     # --parallel (the default from 4 cores): the sift map was built beside the training wherever there are 2 cores
     assert report["environment"]["parallel_build"] == (methods == "sceneloc,sift" and cpu_threads() >= 2)
+    if methods == "sceneloc,sift":  # the baseline's map options, as the report and the map itself record them
+        options = json.loads((out / "work" / "synthetic" / "sift_map" / "map.json").read_text())["options"]
+        assert report["config"]["sift_map"]["synthetic"]["first_octave"] == options["first_octave"] == -1  # 160x120
+        assert options["matcher"] == "exhaustive" and options["pose_neighbours"] is None  # 32 images: all pairs
     scene_root = out / "synthetic"
     test_names = [f"seq-03/frame-{i:06d}.color.png" for i in range(16)]
     assert set(report["scenes"]) == {"synthetic"} and set(report["average"]) == set(methods.split(","))
