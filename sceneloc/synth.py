@@ -2,8 +2,9 @@
 
 A room (about 4 x 4 x 2.5 m, world z up, origin on the floor at the room's centre) holds furniture-like
 boxes, wall pictures and columns. Every planar region carries its own seeded procedural texture (noise,
-shapes, glyphs), so that nothing repeats. Frames are ray cast with trimesh (embree) and shaded with a
-view-independent Lambert model, so a surface point has the same colour in every view.
+shapes, glyphs), so that nothing repeats. Frames are ray cast with embree (embreex, trimesh's binding; without
+it, trimesh's numpy caster) and shaded with a view-independent Lambert model, so a surface point has the same
+colour in every view.
 """
 from __future__ import annotations
 
