@@ -153,8 +153,9 @@ def test_pose_line_round_trip(tmp_path):
 def sift_scene(tmp_path_factory) -> Path:
     from sceneloc.synth import synth_scene
 
-    # 20 frames a sequence: with 16 (32 training views) GLOMAP split or bent the map in 7 of 12 runs here
-    # (half the cameras ~5-40 cm off after the sim3), with 20 in none of 10 (every camera within ~1 cm).
+    # 20 frames a sequence: with 16 (32 training views) SfM split or bent the map in 7 of 11 runs here (18-27
+    # of 32 cameras sim3 inliers, median centre error 1.7-9.9 cm); with 20, GLOMAP did in none of 10 runs
+    # (40 of 40 inliers, median 0.3-0.6 cm).
     return synth_scene(tmp_path_factory.mktemp("sift") / "room", frames=20, train_seqs=2, test_seqs=1,
                        width=320, height=240, seed=1, progress=False)
 
