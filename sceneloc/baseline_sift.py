@@ -202,17 +202,16 @@ class SiftBaseline:
         return vocab
 
     @classmethod
-    def build(cls, scene, out_dir: str | Path, progress: bool = True, first_octave: int = -1,
-              pose_neighbours: int = 15, **kwargs) -> tuple["SiftBaseline", float]:
+    def build(cls, scene, out_dir: str | Path, progress: bool = True, map_options: dict | None = None,
+              **kwargs) -> tuple["SiftBaseline", float]:
         """Extract, triangulate from the scene's training poses and index; returns (baseline, build seconds).
-        ``first_octave`` and ``pose_neighbours`` go to ``map_images``; queries use the map's first octave."""
+        ``map_options`` go to ``map_images`` (e.g. ``first_octave``); queries use the map's first octave."""
         from .mapping import map_images  # the map stage: imported here so the benchmark runs without it for sceneloc
 
         out_dir = Path(out_dir)
         t0 = time.perf_counter()
         if not ((out_dir / "sfm").exists() and (out_dir / "database.db").exists()):
-            map_images(scene.root, out_dir, poses_from=scene.root, first_octave=first_octave,
-                       pose_neighbours=pose_neighbours, progress=progress)
+            map_images(scene.root, out_dir, poses_from=scene.root, progress=progress, **(map_options or {}))
         baseline = cls(out_dir, **kwargs)  # builds retrieval.npz on first load
         return baseline, time.perf_counter() - t0
 

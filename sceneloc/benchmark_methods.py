@@ -112,7 +112,7 @@ def run_sift(scene: Scene, map_dir: Path, prebuilt: bool, progress: bool, extra_
     run = MethodRun("sift")
     t0 = time.perf_counter()
     baseline = SiftBaseline(map_dir) if prebuilt else SiftBaseline.build(scene, map_dir, progress=progress,
-                                                                         **sift_map_options(scene))[0]
+                                                                         map_options=sift_map_options(scene))[0]
     run.build_s = time.perf_counter() - t0 + extra_build_s
     run.map_bytes = baseline.query_bytes()  # what a query needs, not the whole database (all keypoints)
 
@@ -142,7 +142,7 @@ def _build_sift_child(scene_root: str, map_dir: str, cores: set[int], conn) -> N
         from .baseline_sift import SiftBaseline
 
         scene = load_scene(scene_root)
-        conn.send(("ok", SiftBaseline.build(scene, map_dir, progress=False, **sift_map_options(scene))[1]))
+        conn.send(("ok", SiftBaseline.build(scene, map_dir, progress=False, map_options=sift_map_options(scene))[1]))
     except BaseException as e:  # noqa: BLE001 - reported by the parent, with the file the message names
         conn.send(("error", f"{type(e).__name__}: {e}" if not isinstance(e, InputError) else str(e)))
     finally:

@@ -156,6 +156,7 @@ def _map_images(images, out, camera_model, focal, intrinsics, single_camera, mat
     feature_key = _fingerprint({"names": image_list.names, "sizes": image_list.sizes, "root": str(image_list.root.resolve()),
                                 "model": camera_model, "params": params, "single": single_camera,
                                 "max_size": max_image_size, "max_features": max_features,
+                                # absent at COLMAP's -1, so that databases extracted before the option still match
                                 **({"first_octave": first_octave} if first_octave != -1 else {})})
     if stages.get("features") == feature_key and db_path.exists():
         status("[1/4] features: reusing the database")
@@ -176,13 +177,16 @@ def _map_images(images, out, camera_model, focal, intrinsics, single_camera, mat
 
     # Stage 2: matching; each matcher that completed is recorded and not run again.
     chosen = sfm.choose_matcher(matcher, n, poses_known=known is not None)
-    stage_key = f"poses:{pose_neighbours}" if chosen == "poses" else chosen  # other neighbours: other pairs
-    if stage_key in stages.get("matches", []):
+
+    def stage_key(m: str) -> str:  # pairs from poses depend on how many neighbours
+        return f"poses:{pose_neighbours}" if m == "poses" else m
+
+    if stage_key(chosen) in stages.get("matches", []):
         status(f"[2/4] {chosen} matching: reusing the database")
     else:
         with _timed(timings, "match"):
             ran, _ = sfm.match(db_path, chosen, n, out / "vocab_tree.bin", known, pose_neighbours)
-        stages["matches"] = sorted(set(stages.get("matches", [])) | {stage_key, ran if ran != "poses" else stage_key})
+        stages["matches"] = sorted(set(stages.get("matches", [])) | {stage_key(chosen), stage_key(ran)})
         _write_json(stages_path, stages)
     counts = sfm.database_counts(db_path)
     status(f"      matches: {counts['verified_pairs']} verified image pairs")

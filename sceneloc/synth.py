@@ -21,12 +21,6 @@ import numpy as np
 import trimesh
 from tqdm import tqdm
 
-try:
-    import embreex  # noqa: F401 - trimesh's embree binding (a dependency on x86_64)
-    _HAS_EMBREEX = True
-except ImportError:
-    _HAS_EMBREEX = False
-
 from .data import write_matrix
 from .errors import InputError
 from .geometry import intrinsics_matrix, invert_rigid, look_at
@@ -67,7 +61,7 @@ class Room:
         the hit and skips trimesh's unit-length copies of the rays; without it, trimesh's pure-numpy caster.
         """
         if self._caster is None:
-            self._caster = _EmbreeCaster(self.mesh) if _HAS_EMBREEX else \
+            self._caster = _EmbreeCaster(self.mesh) if trimesh.ray.has_embree else \
                 trimesh.ray.ray_triangle.RayMeshIntersector(self.mesh)
         if isinstance(self._caster, _EmbreeCaster):
             return self._caster.run(origin, rays_n3)

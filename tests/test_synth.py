@@ -79,7 +79,7 @@ def test_embree_and_numpy_ray_casters_agree():
     from sceneloc import synth
     from sceneloc.geometry import intrinsics_matrix, invert_rigid
 
-    if not synth._HAS_EMBREEX:
+    if not synth.trimesh.ray.has_embree:
         pytest.skip("embreex is not installed: the renderer uses the numpy caster only")
     room = synth.make_room(0)
     K = intrinsics_matrix(52.5, 52.5, 32, 24)
