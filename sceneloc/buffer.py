@@ -10,7 +10,6 @@ import math
 import time
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 import torch
 import torch.nn.functional as F
@@ -18,6 +17,7 @@ from tqdm import tqdm
 
 from .model import OUTPUT_STRIDE, Head, autocast, fuse_conv_bn, normalise_gray, output_pixel_centers
 from .trainset import TrainingSet
+from .warp import map_points, tilt_homography, warp_to
 
 MIN_VIEWS = 8  # a time-capped buffer still holds at least this many views
 
@@ -45,7 +45,7 @@ def _affine(rng: np.random.Generator, W: int, H: int) -> np.ndarray:
 
 @torch.no_grad()
 def build_buffer(encoder: torch.nn.Module, ts: TrainingSet, device: torch.device, passes: int = 2, seed: int = 0,
-                 progress: bool = True, max_seconds: float | None = None) -> FeatureBuffer:
+                 progress: bool = True, max_seconds: float | None = None, tilt_deg: float = 0.0) -> FeatureBuffer:
     """Encoder features of every view: pass 0 as is, further passes randomly zoomed, rotated and re-lit.
 
     ``max_seconds`` stops early, after at least ``MIN_VIEWS`` views (views in random order within each pass,
@@ -68,13 +68,13 @@ def build_buffer(encoder: torch.nn.Module, ts: TrainingSet, device: torch.device
         A = np.array([[1.0, 0, 0], [0, 1.0, 0]]) if p == 0 else _affine(rng, W, H)
         g = img.astype(np.float32)
         if p > 0:
-            M = np.hstack([A[:, :2], (A[:, :2] @ [0.5, 0.5] + A[:, 2] - 0.5)[:, None]])
-            g = cv2.warpAffine(g, M, (W, H), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                               borderMode=cv2.BORDER_REFLECT101) * rng.uniform(0.9, 1.1) + rng.uniform(-8, 8)
+            if tilt_deg > 0:
+                A = tilt_homography(rng, ts.Ks[i], tilt_deg) @ np.vstack([A, [0, 0, 1]])
+            g = warp_to(g, A, (W, H)) * rng.uniform(0.9, 1.1) + rng.uniform(-8, 8)
         x = torch.from_numpy(normalise_gray(g))[None, None].to(device).contiguous(memory_format=torch.channels_last)
         with autocast(device):
             f = encoder(x)[0, :, : H // OUTPUT_STRIDE, : W // OUTPUT_STRIDE]  # sizes not divisible by 8
-        uv = cells @ A[:, :2].T + A[:, 2]
+        uv = map_points(A, cells)
         inside = (uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H)
         feats.append(f.reshape(f.shape[0], -1).T[torch.from_numpy(inside).to(device)].to(torch.bfloat16).cpu())
         frames.append(np.full(int(inside.sum()), i, np.int64))

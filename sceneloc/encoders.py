@@ -73,7 +73,7 @@ def pretrained_encoder(path: str | Path | None = None) -> tuple[Encoder, str, di
     """
     payload = _pretrained_payload(str(path or os.environ.get("SCENELOC_ENCODER_FILE") or PRETRAINED_FILE))
     arch = payload["meta"]["arch"]
-    enc = Encoder(arch["encoder_width"], arch["channels"])
+    enc = Encoder(arch["encoder_width"], arch["channels"], arch.get("encoder_last_kernel", 3))
     enc.load_state_dict({k: v.float() for k, v in payload["state_dict"].items()})
     for p in enc.parameters():
         p.requires_grad_(False)

@@ -31,10 +31,13 @@ def conv_bn(cin: int, cout: int, stride: int = 1, k: int = 3) -> nn.Sequential:
 class Encoder(nn.Module):
     """Grayscale image (b, 1, h, w), normalised -> features (b, C, h/8, w/8); receptive field 75 px.
 
+    ``last_kernel`` 1 makes the last layer a 1x1 convolution (receptive field 59 px): that layer, 256 -> 256
+    channels 3x3, was 42% of the encoder's multiply-adds.
+
     Early downsampling keeps it cheap on a CPU: 640x480 runs in about 16 ms in bf16 on 2 cores.
     """
 
-    def __init__(self, width: int = 16, out_channels: int = 256):
+    def __init__(self, width: int = 16, out_channels: int = 256, last_kernel: int = 3):
         super().__init__()
         w = width
         self.out_channels = out_channels
@@ -42,7 +45,7 @@ class Encoder(nn.Module):
             conv_bn(1, w, 2), conv_bn(w, 2 * w),  # /2
             conv_bn(2 * w, 4 * w, 2), conv_bn(4 * w, 4 * w),  # /4
             conv_bn(4 * w, 8 * w, 2), conv_bn(8 * w, 8 * w),  # /8
-            conv_bn(8 * w, out_channels), conv_bn(out_channels, out_channels),
+            conv_bn(8 * w, out_channels), conv_bn(out_channels, out_channels, k=last_kernel),
         )
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -90,9 +93,9 @@ class SceneCoordNet(nn.Module):
     """Image (b, 1, h, w) normalised grayscale -> world XYZ (b, 3, h/8, w/8) in metres."""
 
     def __init__(self, center=(0.0, 0.0, 0.0), scale: float = 1.0, encoder_width: int = 16, channels: int = 256,
-                 head_hidden: int = 256):
+                 head_hidden: int = 256, encoder_last_kernel: int = 3):
         super().__init__()
-        self.encoder = Encoder(encoder_width, channels)
+        self.encoder = Encoder(encoder_width, channels, encoder_last_kernel)
         self.head = Head(channels, head_hidden)
         self.register_buffer("center", torch.tensor(center, dtype=torch.float32).view(1, 3, 1, 1))
         self.register_buffer("scale", torch.tensor(float(scale)))
@@ -185,8 +188,12 @@ class ModelFile:
         return np.asarray(self.meta["K"], dtype=np.float64)  # intrinsics at train_size
 
 
-def _arch_kwargs(meta: dict) -> dict:
-    return {k: meta["arch"][k] for k in ("encoder_width", "channels", "head_hidden")}
+ARCH_KEYS = ("encoder_width", "channels", "head_hidden", "encoder_last_kernel")
+
+
+def arch_kwargs(arch: dict) -> dict:
+    """SceneCoordNet's size arguments from an ``arch`` record (models before encoder_last_kernel: 3)."""
+    return {k: arch.get(k, 3) if k == "encoder_last_kernel" else arch[k] for k in ARCH_KEYS}
 
 
 def save_model(path: str | Path, net: SceneCoordNet, meta: dict, fp16: bool = True) -> int:
@@ -250,7 +257,7 @@ def load_model(path: str | Path, device: str | torch.device = "cpu") -> ModelFil
     payload = read_model_payload(path)
     meta = payload["meta"]
     try:
-        net = SceneCoordNet(**_arch_kwargs(meta))
+        net = SceneCoordNet(**arch_kwargs(meta["arch"]))
         state = {k: v.float() for k, v in payload["state_dict"].items()}
         if meta["arch"].get("encoder") == "pretrained":  # head-only file: the encoder comes with the package
             from .encoders import pretrained_encoder

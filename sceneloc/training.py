@@ -17,7 +17,6 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-import cv2
 import numpy as np
 import torch
 from tqdm import tqdm
@@ -27,11 +26,20 @@ from .atomic import atomic_path
 from .errors import InputError
 from .encoders import ENCODERS, FROM_PRETRAINED, FROZEN, fit_batchnorm, pretrained_encoder
 from .losses import angle_error_px, coord_error_px, robust, tau_schedule
-from .model import OUTPUT_STRIDE, SceneCoordNet, autocast, cpu_has_fast_bf16, normalise_gray, pick_device, save_model
+from .model import (OUTPUT_STRIDE, SceneCoordNet, arch_kwargs, autocast, cpu_has_fast_bf16, normalise_gray, pick_device,
+                    save_model)
 from .trainset import TrainingSet, load_training_set
+from .warp import map_points, tilt_homography, warp_to
 
 ARCH = {"name": "sceneloc-fcn", "version": 1, "encoder": "scratch", "encoder_width": 16, "channels": 256,
-        "head_hidden": 256}
+        "head_hidden": 256, "encoder_last_kernel": 3}
+ENCODER_ARCH_KEYS = ("encoder_width", "channels", "encoder_last_kernel")  # what an encoder file's arch records
+
+
+def encoder_arch(encoder_meta: dict) -> dict:
+    """The architecture an encoder file records (files before encoder_last_kernel had 3x3 last layers)."""
+    arch = {"encoder_last_kernel": 3, **encoder_meta["arch"]}
+    return {k: arch[k] for k in ENCODER_ARCH_KEYS}
 
 
 @dataclass
@@ -66,6 +74,7 @@ class TrainConfig:
     # at most this share of a head phase's time budget goes to building its buffer (views in random order):
     # without fast bf16 a full buffer costs ~100 s on one CPU thread, more than a short warm-up's budget
     buffer_max_share: float = 0.5
+    tilt_deg: float = 0.0  # perspective augmentation (end to end and the buffer's augmented passes), degrees
     checkpoint_minutes: float = 2.0
     threads: int | None = None  # torch CPU threads (default: torch's; 1 is far faster on a busy machine)
     seed: int = 0
@@ -99,8 +108,10 @@ def _crop_affine(rng, W, H, crop, scale_range=(2 / 3, 3 / 2), max_rot_deg=15.0) 
 
 
 def make_batch(ts: TrainingSet, rng: np.random.Generator, batch: int, crop: int, augment: bool = True,
-               gain_range=(0.9, 1.1), offset: float = 8.0):
-    """Warped crops (b, 1, crop, crop) and, per output cell, its frame, source pixel and 3D target."""
+               gain_range=(0.9, 1.1), offset: float = 8.0, tilt_deg: float = 0.0):
+    """Warped crops (b, 1, crop, crop) and, per output cell, its frame, source pixel and 3D target.
+
+    ``tilt_deg`` > 0 adds a perspective warp (:func:`tilt_homography`) to the augmentation."""
     idx = rng.choice(len(ts.images), size=batch, replace=len(ts.images) < batch)
     H, W = ts.images[0].shape
     imgs = np.empty((batch, crop, crop), np.float32)
@@ -111,13 +122,13 @@ def make_batch(ts: TrainingSet, rng: np.random.Generator, batch: int, crop: int,
     for b, i in enumerate(idx):
         A = _crop_affine(rng, W, H, crop) if augment else np.array([[1.0, 0, rng.uniform(0, max(0, W - crop))],
                                                                       [0, 1.0, rng.uniform(0, max(0, H - crop))]])
-        M = np.hstack([A[:, :2], (A[:, :2] @ [0.5, 0.5] + A[:, 2] - 0.5)[:, None]])  # OpenCV pixel centres
-        warped = cv2.warpAffine(ts.images[i], M, (crop, crop), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                                borderMode=cv2.BORDER_REFLECT101).astype(np.float32)
+        if augment and tilt_deg > 0:
+            A = tilt_homography(rng, ts.Ks[i], tilt_deg) @ np.vstack([A, [0, 0, 1]])
+        warped = warp_to(ts.images[i], A, (crop, crop))
         if augment:  # mild: strong jitter removed the intensity cue and stalled short runs (tools/bench_train.py)
             warped = warped * rng.uniform(*gain_range) + rng.uniform(-offset, offset)
         imgs[b] = normalise_gray(warped)
-        uv_src[b] = cells @ A[:, :2].T + A[:, 2]
+        uv_src[b] = map_points(A, cells)
     frame = np.repeat(idx, g * g)
     uv = uv_src.reshape(-1, 2)
     inside = (uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H)
@@ -228,14 +239,15 @@ def _train(scene, model_path, minutes, iterations, supervision, device, resume, 
         raise InputError(f"train: --crop must be a multiple of {OUTPUT_STRIDE}, got {cfg.crop}")
     arch = dict(ARCH, encoder=cfg.encoder, head_hidden=cfg.head_hidden)
     if cfg.encoder in FROM_PRETRAINED:
-        encoder, arch["encoder_hash"], _ = pretrained_encoder()
+        encoder, arch["encoder_hash"], enc_meta = pretrained_encoder()
+        arch.update(encoder_arch(enc_meta))  # the network is built around the file's encoder
     # on a CPU, about 320 px wide (half of 640x480) buys four times the views per minute; the pretrained
     # encoder learned its features at that scale (320x240, f = 262.5 px), so it keeps 320 on CUDA too
     ts = load_training_set(scene, supervision=cfg.supervision, scale=cfg.scale,
                            target_width=320 if dev.type == "cpu" or cfg.encoder in FROM_PRETRAINED else 640,
                            progress=progress)
     center, scale = _scene_normalisation(ts)
-    net = SceneCoordNet(center=center, scale=scale, **{k: arch[k] for k in ("encoder_width", "channels", "head_hidden")})
+    net = SceneCoordNet(center=center, scale=scale, **arch_kwargs(arch))
     if cfg.encoder in FROM_PRETRAINED:
         net.encoder.load_state_dict(encoder.state_dict())
     elif cfg.encoder == "random":
@@ -303,6 +315,7 @@ def _run_phase(kind: str, phase: int, net: SceneCoordNet, ctx: dict, state: dict
     else:
         t0 = time.monotonic()
         buf = build_buffer(net.encoder, ts, dev, passes=cfg.buffer_passes, seed=cfg.seed, progress=progress,
+                           tilt_deg=cfg.tilt_deg,
                            max_seconds=cfg.buffer_max_share * budget_s if budget_s else None)
         if state["phase_step"] == 0:  # building the buffer is part of the budget
             state["elapsed"] += time.monotonic() - t0
@@ -334,7 +347,7 @@ def _run_phase(kind: str, phase: int, net: SceneCoordNet, ctx: dict, state: dict
             for gparam in opt.param_groups:
                 gparam["lr"] = lr
             if kind == "e2e":
-                imgs, frame, uv, target, depth, valid = make_batch(ts, rng, cfg.batch, cfg.crop)
+                imgs, frame, uv, target, depth, valid = make_batch(ts, rng, cfg.batch, cfg.crop, tilt_deg=cfg.tilt_deg)
                 x = torch.from_numpy(imgs)[:, None].to(dev).contiguous(memory_format=torch.channels_last)
                 with autocast(dev):
                     pred = net(x)

@@ -62,6 +62,30 @@ def test_head_only_model_file(tiny_scene, tmp_path, monkeypatch, other_encoder):
         load_model(r.model_path)
 
 
+def test_the_encoder_file_decides_the_network_architecture(tiny_scene, tmp_path, monkeypatch):
+    """An encoder file with a 1x1 last layer gives models with one; files without the record mean 3x3."""
+    torch.manual_seed(2)
+    enc_file = tmp_path / "k1.pt"
+    encoders.save_encoder(enc_file, Encoder(16, 256, last_kernel=1).eval(),
+                          {"arch": {"encoder_width": 16, "channels": 256, "encoder_last_kernel": 1}})
+    monkeypatch.setenv("SCENELOC_ENCODER_FILE", str(enc_file))
+    r = training.train(tiny_scene, tmp_path / "m.pt", minutes=None, iterations=4, supervision="depth",
+                       encoder="finetune", **FAST)
+    meta = read_model_payload(r.model_path)["meta"]
+    assert meta["arch"]["encoder_last_kernel"] == 1
+    m = load_model(r.model_path)
+    assert m.net.encoder.layers[7][0].kernel_size == (1, 1) and m.net.encoder.layers[6][0].kernel_size == (3, 3)
+    w, h = meta["train_size"]
+    rgb = np.random.default_rng(0).integers(0, 256, (h, w, 3)).astype(np.uint8)
+    xyz, uv = predict_coords(m, rgb, np.asarray(meta["K"]))
+    assert xyz.shape == ((h // 8) * (w // 8), 3) and np.isfinite(xyz).all()
+    assert encoders.pretrained_encoder()[0].layers[7][0].kernel_size == (1, 1)
+    # the shipped file's record has no encoder_last_kernel: it stays the 3x3 network it was trained as
+    monkeypatch.delenv("SCENELOC_ENCODER_FILE")
+    assert training.encoder_arch(encoders.pretrained_encoder()[2])["encoder_last_kernel"] == 3
+    assert encoders.pretrained_encoder()[0].layers[7][0].kernel_size == (3, 3)
+
+
 def test_pretrained_head_training_reduces_angle_error(tiny_scene, tmp_path):
     from sceneloc.data import load_scene
     from test_training import median_angle_error

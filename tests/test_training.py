@@ -160,8 +160,10 @@ def test_buffer_time_cap_keeps_views_from_the_whole_scene(tiny_scene):
     assert views.max() - views.min() > len(ts.images) / 2  # random order, not the first eight
 
 
-def test_augmented_crops_keep_their_source_pixels(tiny_scene, monkeypatch):
-    """The crop's pixel at each output cell is the source image at the cell's recorded source pixel."""
+@pytest.mark.parametrize("tilt_deg", [0.0, 12.0])
+def test_augmented_crops_keep_their_source_pixels(tiny_scene, monkeypatch, tilt_deg):
+    """The crop's pixel at each output cell is the source image at the cell's recorded source pixel,
+    also through a perspective (tilt) warp."""
     import cv2
 
     from sceneloc.trainset import load_training_set
@@ -169,7 +171,11 @@ def test_augmented_crops_keep_their_source_pixels(tiny_scene, monkeypatch):
     ts = load_training_set(tiny_scene, progress=False)
     monkeypatch.setattr(training, "_crop_affine", lambda rng, W, H, crop: _forced_affine(W, H, crop))
     imgs, frame, uv, target, depth, inside = training.make_batch(ts, np.random.default_rng(1), 2, 64, augment=False)
-    imgs_aug, frame_a, uv_a, *_ = training.make_batch(ts, np.random.default_rng(1), 2, 64, augment=True)
+    imgs_aug, frame_a, uv_a, *_ = training.make_batch(ts, np.random.default_rng(1), 2, 64, augment=True,
+                                                      tilt_deg=tilt_deg)
+    if tilt_deg:  # a perspective warp: the source pixels of a row of cells are no longer evenly spaced
+        steps = np.diff(uv_a[:8], axis=0)
+        assert np.ptp(np.linalg.norm(steps, axis=1)) > 0.05
     g = 64 // 8
     for b in range(2):
         src = ts.images[frame_a[b * g * g]].astype(np.float32)

@@ -36,9 +36,9 @@ from tqdm import tqdm
 from sceneloc.encoders import pretrained_encoder, save_encoder
 from sceneloc.errors import InputError
 from sceneloc.model import OUTPUT_STRIDE, Encoder, autocast, normalise_gray, output_pixel_centers, pick_device
-from sceneloc.synth import synth_scene
+from sceneloc.synth import GENERATOR_VERSION, synth_scene
 from sceneloc.trainset import TrainingSet, load_training_set
-from sceneloc.training import ARCH, _atomic_torch_save, _crop_affine
+from sceneloc.training import ARCH, ENCODER_ARCH_KEYS, _atomic_torch_save, _crop_affine, encoder_arch
 
 FIRST_SEED = 100  # seeds below are kept for evaluation scenes the encoder never saw
 
@@ -48,12 +48,21 @@ def room_size(seed: int) -> tuple[float, float, float]:
     return float(rng.uniform(3.8, 6.0)), float(rng.uniform(3.8, 6.0)), float(rng.uniform(2.4, 3.2))
 
 
+def _rendered(folder: Path, frames: int) -> bool:
+    """Whether ``folder`` holds a room rendered by this renderer with ``frames`` frames (else render again)."""
+    try:
+        meta = json.loads((folder / "synth.json").read_text())
+    except (OSError, ValueError):
+        return False
+    return meta.get("version") == GENERATOR_VERSION and meta.get("frames_per_sequence") == frames
+
+
 def make_data(data: Path, scenes: int, frames: int) -> list[Path]:
     out = []
     for i in tqdm(range(scenes), desc="pretrain: scenes", unit="scene"):
         seed = FIRST_SEED + i
         folder = data / f"room-{seed}"
-        if not (folder / "synth.json").exists():
+        if not _rendered(folder, frames):
             synth_scene(folder, frames=frames, train_seqs=1, test_seqs=0, width=320, height=240, seed=seed,
                         overwrite=True, progress=False, room_size=room_size(seed))
         out.append(folder)
@@ -139,19 +148,22 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--resume", action="store_true")
+    ap.add_argument("--last-kernel", type=int, choices=[1, 3], default=ARCH["encoder_last_kernel"],
+                    help="kernel of the encoder's last layer (1: a third fewer multiply-adds, receptive field 59 px)")
     ap.add_argument("--init", default=None,
                     help="start from this encoder file (e.g. the shipped one) instead of random weights")
     args = ap.parse_args()
     if args.soft_m > 0 and args.neighbour_m > 0:  # a masked neighbour with a soft target weight: infinite loss
         ap.error("--soft-m and --neighbour-m exclude each other")
-    arch = {k: ARCH[k] for k in ("encoder_width", "channels")}
+    arch = {k: ARCH[k] for k in ENCODER_ARCH_KEYS}
+    arch["encoder_last_kernel"] = args.last_kernel
     init, init_state = None, None
     if args.init:  # checked before minutes of rendering; its pretraining is recorded in the new metadata
         try:
             init_enc, init_hash, init_meta = pretrained_encoder(args.init)
         except InputError as e:
             raise SystemExit(str(e))
-        if init_meta["arch"] != arch:
+        if encoder_arch(init_meta) != arch:
             raise SystemExit(f"{args.init}: encoder architecture {init_meta['arch']} is not sceneloc's {arch}")
         init_state = init_enc.state_dict()
         init = {"file": Path(args.init).name, "hash": init_hash, "pretraining": init_meta.get("pretraining")}
@@ -161,7 +173,7 @@ def main() -> None:
     torch.manual_seed(args.seed)
     folders = make_data(Path(args.data), args.scenes, args.frames)
     sets = [load_training_set(f, supervision="depth", target_width=320, progress=False) for f in folders]
-    enc = Encoder(ARCH["encoder_width"], ARCH["channels"]).to(dev).to(memory_format=torch.channels_last)
+    enc = Encoder(arch["encoder_width"], arch["channels"], arch["encoder_last_kernel"]).to(dev).to(memory_format=torch.channels_last)
     opt = torch.optim.AdamW(enc.parameters(), lr=args.lr, weight_decay=1e-4)
     out = Path(args.out)
     ckpt = Path(str(out) + ".ckpt")
