@@ -289,7 +289,7 @@ def _train(scene, model_path, minutes, iterations, supervision, device, resume, 
             "supervision": ts.supervision,
             "training": {"iterations": state["step"], "seconds": round(state["elapsed"], 1), "batch": cfg.batch,
                          "crop": cfg.crop, "head_fraction": cfg.head_fraction, "head_warmup": warmup, "head_batch": cfg.head_batch,
-                         "buffer_passes": cfg.buffer_passes,
+                         "buffer_passes": cfg.buffer_passes, "tilt_deg": cfg.tilt_deg,
                          # steps per phase (head warm-up, end to end, head on buffer): on a shared machine a time
                          # budget buys a varying number of them, which explains most of the run-to-run spread
                          "phase_steps": list(state["phase_steps"]),
