@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from .errors import InputError
-from .model import Encoder, _plain, load_payload, normalise_gray, write_payload
+from .model import Encoder, _plain, encoder_arch, load_payload, normalise_gray, write_payload
 
 FROM_PRETRAINED = ("pretrained", "finetune")  # encoders that start from the shipped weights
 FROZEN = ("pretrained", "random")  # encoders that are never trained: the whole budget goes to the head
@@ -72,8 +72,8 @@ def pretrained_encoder(path: str | Path | None = None) -> tuple[Encoder, str, di
     with it record its hash, and load only where the same file is in use.
     """
     payload = _pretrained_payload(str(path or os.environ.get("SCENELOC_ENCODER_FILE") or PRETRAINED_FILE))
-    arch = payload["meta"]["arch"]
-    enc = Encoder(arch["encoder_width"], arch["channels"], arch.get("encoder_last_kernel", 3))
+    arch = encoder_arch(payload["meta"])
+    enc = Encoder(arch["encoder_width"], arch["channels"], arch["encoder_last_kernel"])
     enc.load_state_dict({k: v.float() for k, v in payload["state_dict"].items()})
     for p in enc.parameters():
         p.requires_grad_(False)

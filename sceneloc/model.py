@@ -188,12 +188,21 @@ class ModelFile:
         return np.asarray(self.meta["K"], dtype=np.float64)  # intrinsics at train_size
 
 
-ARCH_KEYS = ("encoder_width", "channels", "head_hidden", "encoder_last_kernel")
+ARCH_KEYS = ("encoder_width", "channels", "head_hidden", "encoder_last_kernel")  # SceneCoordNet's sizes
+ENCODER_ARCH_KEYS = ("encoder_width", "channels", "encoder_last_kernel")  # what an encoder file's arch records
+ARCH_DEFAULTS = {"encoder_last_kernel": 3}  # for files written before the key existed
 
 
 def arch_kwargs(arch: dict) -> dict:
-    """SceneCoordNet's size arguments from an ``arch`` record (models before encoder_last_kernel: 3)."""
-    return {k: arch.get(k, 3) if k == "encoder_last_kernel" else arch[k] for k in ARCH_KEYS}
+    """SceneCoordNet's size arguments from a model's ``arch`` record."""
+    arch = {**ARCH_DEFAULTS, **arch}
+    return {k: arch[k] for k in ARCH_KEYS}
+
+
+def encoder_arch(encoder_meta: dict) -> dict:
+    """The encoder architecture an encoder file's metadata records."""
+    arch = {**ARCH_DEFAULTS, **encoder_meta["arch"]}
+    return {k: arch[k] for k in ENCODER_ARCH_KEYS}
 
 
 def save_model(path: str | Path, net: SceneCoordNet, meta: dict, fp16: bool = True) -> int:

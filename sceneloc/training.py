@@ -26,20 +26,13 @@ from .atomic import atomic_path
 from .errors import InputError
 from .encoders import ENCODERS, FROM_PRETRAINED, FROZEN, fit_batchnorm, pretrained_encoder
 from .losses import angle_error_px, coord_error_px, robust, tau_schedule
-from .model import (OUTPUT_STRIDE, SceneCoordNet, arch_kwargs, autocast, cpu_has_fast_bf16, normalise_gray, pick_device,
-                    save_model)
+from .model import (OUTPUT_STRIDE, SceneCoordNet, arch_kwargs, autocast, cpu_has_fast_bf16, encoder_arch, normalise_gray,
+                    pick_device, save_model)
 from .trainset import TrainingSet, load_training_set
 from .warp import map_points, tilt_homography, warp_to
 
 ARCH = {"name": "sceneloc-fcn", "version": 1, "encoder": "scratch", "encoder_width": 16, "channels": 256,
         "head_hidden": 256, "encoder_last_kernel": 3}
-ENCODER_ARCH_KEYS = ("encoder_width", "channels", "encoder_last_kernel")  # what an encoder file's arch records
-
-
-def encoder_arch(encoder_meta: dict) -> dict:
-    """The architecture an encoder file records (files before encoder_last_kernel had 3x3 last layers)."""
-    arch = {"encoder_last_kernel": 3, **encoder_meta["arch"]}
-    return {k: arch[k] for k in ENCODER_ARCH_KEYS}
 
 
 @dataclass

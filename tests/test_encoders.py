@@ -9,7 +9,8 @@ import torch
 
 from sceneloc import encoders, training
 from sceneloc.errors import InputError
-from sceneloc.model import Encoder, SceneCoordNet, fuse_conv_bn, load_model, predict_coords, read_model_payload
+from sceneloc.model import (Encoder, SceneCoordNet, encoder_arch, fuse_conv_bn, load_model, predict_coords,
+                            read_model_payload)
 
 ROOT = Path(__file__).resolve().parents[1]
 FAST = dict(crop=64, batch=8, scale=1.0, progress=False, device="cpu")
@@ -82,7 +83,7 @@ def test_the_encoder_file_decides_the_network_architecture(tiny_scene, tmp_path,
     assert encoders.pretrained_encoder()[0].layers[7][0].kernel_size == (1, 1)
     # the shipped file's record has no encoder_last_kernel: it stays the 3x3 network it was trained as
     monkeypatch.delenv("SCENELOC_ENCODER_FILE")
-    assert training.encoder_arch(encoders.pretrained_encoder()[2])["encoder_last_kernel"] == 3
+    assert encoder_arch(encoders.pretrained_encoder()[2])["encoder_last_kernel"] == 3
     assert encoders.pretrained_encoder()[0].layers[7][0].kernel_size == (3, 3)
 
 

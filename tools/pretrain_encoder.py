@@ -35,10 +35,11 @@ from tqdm import tqdm
 
 from sceneloc.encoders import pretrained_encoder, save_encoder
 from sceneloc.errors import InputError
-from sceneloc.model import OUTPUT_STRIDE, Encoder, autocast, normalise_gray, output_pixel_centers, pick_device
+from sceneloc.model import (ENCODER_ARCH_KEYS, OUTPUT_STRIDE, Encoder, autocast, encoder_arch, normalise_gray,
+                            output_pixel_centers, pick_device)
 from sceneloc.synth import GENERATOR_VERSION, synth_scene
 from sceneloc.trainset import TrainingSet, load_training_set
-from sceneloc.training import ARCH, ENCODER_ARCH_KEYS, _atomic_torch_save, _crop_affine, encoder_arch
+from sceneloc.training import ARCH, _atomic_torch_save, _crop_affine
 
 FIRST_SEED = 100  # seeds below are kept for evaluation scenes the encoder never saw
 
