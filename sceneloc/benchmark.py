@@ -168,19 +168,12 @@ def report_markdown(report: dict) -> str:
 
 def prepare_synthetic(out: Path, frames: int, width: int, height: int, seed: int, progress: bool) -> Path:
     """The default synthetic scene in OUT/synthetic, rendered once and reused while its parameters match."""
-    from .synth import GENERATOR_VERSION, synth_scene
+    from .synth import is_rendered, synth_scene
 
     folder = out / "synthetic"
-    want = {"version": GENERATOR_VERSION, "seed": seed, "frames_per_sequence": frames, "train_sequences": 2,
-            "test_sequences": 1, "width": width, "height": height}
-    meta_path = folder / "synth.json"
-    if meta_path.exists():
-        try:
-            meta = json.loads(meta_path.read_text())
-        except json.JSONDecodeError:
-            meta = {}
-        if all(meta.get(k) == v for k, v in want.items()):
-            return folder
+    if is_rendered(folder, seed=seed, frames_per_sequence=frames, train_sequences=2, test_sequences=1, width=width,
+                   height=height):
+        return folder
     return synth_scene(folder, frames=frames, train_seqs=2, test_seqs=1, width=width, height=height, seed=seed,
                        overwrite=True, progress=progress)
 

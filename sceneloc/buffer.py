@@ -17,7 +17,7 @@ from tqdm import tqdm
 
 from .model import OUTPUT_STRIDE, Head, autocast, fuse_conv_bn, normalise_gray, output_pixel_centers
 from .trainset import TrainingSet
-from .warp import map_points, tilt_homography, warp_to
+from .warp import map_points, warp_to, with_tilt
 
 MIN_VIEWS = 8  # a time-capped buffer still holds at least this many views
 
@@ -68,8 +68,7 @@ def build_buffer(encoder: torch.nn.Module, ts: TrainingSet, device: torch.device
         A = np.array([[1.0, 0, 0], [0, 1.0, 0]]) if p == 0 else _affine(rng, W, H)
         g = img.astype(np.float32)
         if p > 0:
-            if tilt_deg > 0:
-                A = tilt_homography(rng, ts.Ks[i], tilt_deg) @ np.vstack([A, [0, 0, 1]])
+            A = with_tilt(A, rng, ts.Ks[i], tilt_deg)
             g = warp_to(g, A, (W, H)) * rng.uniform(0.9, 1.1) + rng.uniform(-8, 8)
         x = torch.from_numpy(normalise_gray(g))[None, None].to(device).contiguous(memory_format=torch.channels_last)
         with autocast(device):

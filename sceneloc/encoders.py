@@ -72,8 +72,7 @@ def pretrained_encoder(path: str | Path | None = None) -> tuple[Encoder, str, di
     with it record its hash, and load only where the same file is in use.
     """
     payload = _pretrained_payload(str(path or os.environ.get("SCENELOC_ENCODER_FILE") or PRETRAINED_FILE))
-    arch = encoder_arch(payload["meta"])
-    enc = Encoder(arch["encoder_width"], arch["channels"], arch["encoder_last_kernel"])
+    enc = Encoder.from_arch(encoder_arch(payload["meta"]))
     enc.load_state_dict({k: v.float() for k, v in payload["state_dict"].items()})
     for p in enc.parameters():
         p.requires_grad_(False)

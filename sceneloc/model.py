@@ -48,6 +48,11 @@ class Encoder(nn.Module):
             conv_bn(8 * w, out_channels), conv_bn(out_channels, out_channels, k=last_kernel),
         )
 
+    @classmethod
+    def from_arch(cls, arch: dict) -> "Encoder":
+        """The encoder an architecture record (``encoder_arch``) describes."""
+        return cls(arch["encoder_width"], arch["channels"], arch["encoder_last_kernel"])
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.layers(x)
 

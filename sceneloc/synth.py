@@ -392,6 +392,16 @@ def _rendered(room: Room, seed: int, room_size, K: np.ndarray, width: int, heigh
                 yield s, i0 + j, rgb, depth
 
 
+def is_rendered(folder: str | Path, **params) -> bool:
+    """Whether ``folder`` holds a scene from this renderer (``GENERATOR_VERSION``) whose ``synth.json`` has
+    these parameters (``seed=0, frames_per_sequence=300, ...``), so that it can be reused instead of rendered."""
+    try:
+        meta = json.loads((Path(folder) / "synth.json").read_text())
+    except (OSError, ValueError):
+        return False
+    return all(meta.get(k) == v for k, v in {"version": GENERATOR_VERSION, **params}.items())
+
+
 def synth_scene(out: str | Path, frames: int = 300, train_seqs: int = 2, test_seqs: int = 1, width: int = 640,
                 height: int = 480, seed: int = 0, nuisance: bool = False, focal: float | None = None,
                 overwrite: bool = False, progress: bool = True, room_size: tuple[float, float, float] | None = None,

@@ -29,7 +29,7 @@ from .losses import angle_error_px, coord_error_px, robust, tau_schedule
 from .model import (OUTPUT_STRIDE, SceneCoordNet, arch_kwargs, autocast, cpu_has_fast_bf16, encoder_arch, normalise_gray,
                     pick_device, save_model)
 from .trainset import TrainingSet, load_training_set
-from .warp import map_points, tilt_homography, warp_to
+from .warp import map_points, warp_to, with_tilt
 
 ARCH = {"name": "sceneloc-fcn", "version": 1, "encoder": "scratch", "encoder_width": 16, "channels": 256,
         "head_hidden": 256, "encoder_last_kernel": 3}
@@ -115,8 +115,8 @@ def make_batch(ts: TrainingSet, rng: np.random.Generator, batch: int, crop: int,
     for b, i in enumerate(idx):
         A = _crop_affine(rng, W, H, crop) if augment else np.array([[1.0, 0, rng.uniform(0, max(0, W - crop))],
                                                                       [0, 1.0, rng.uniform(0, max(0, H - crop))]])
-        if augment and tilt_deg > 0:
-            A = tilt_homography(rng, ts.Ks[i], tilt_deg) @ np.vstack([A, [0, 0, 1]])
+        if augment:
+            A = with_tilt(A, rng, ts.Ks[i], tilt_deg)
         warped = warp_to(ts.images[i], A, (crop, crop))
         if augment:  # mild: strong jitter removed the intensity cue and stalled short runs (tools/bench_train.py)
             warped = warped * rng.uniform(*gain_range) + rng.uniform(-offset, offset)

@@ -22,6 +22,13 @@ def tilt_homography(rng: np.random.Generator, K: np.ndarray, max_deg: float) -> 
     return K @ Rx @ Ry @ np.linalg.inv(K)
 
 
+def with_tilt(src_from_out: np.ndarray, rng: np.random.Generator, K: np.ndarray, max_deg: float) -> np.ndarray:
+    """``src_from_out`` (2x3) followed by a random :func:`tilt_homography` (3x3); unchanged when ``max_deg`` is 0."""
+    if max_deg <= 0:
+        return src_from_out
+    return tilt_homography(rng, K, max_deg) @ np.vstack([src_from_out, [0, 0, 1]])
+
+
 def warp_to(img: np.ndarray, src_from_out: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     """``img`` resampled at ``src_from_out`` (2x3 affine or 3x3 homography, COLMAP pixel convention both
     sides) for an output of ``size`` (w, h), float32, borders reflected."""

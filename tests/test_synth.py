@@ -93,3 +93,19 @@ def test_embree_and_numpy_ray_casters_agree():
     assert np.median(np.abs(depth_e - depth_n)[both]) < 1e-5  # metres: the same surface, float32 precision
     same = (np.abs(rgb_e.astype(int) - rgb_n).max(-1) <= 2).mean()
     assert same > 0.97  # faces that meet at an edge may be picked differently by the two casters
+
+
+def test_is_rendered_reuses_only_a_scene_with_the_same_parameters(tiny_scene, tmp_path):
+    import shutil
+
+    from sceneloc.synth import is_rendered
+
+    assert is_rendered(tiny_scene, seed=3, frames_per_sequence=30, width=160, height=120)
+    assert not is_rendered(tiny_scene, seed=4)
+    assert not is_rendered(tmp_path / "absent")
+    copy = tmp_path / "copy"
+    shutil.copytree(tiny_scene, copy)
+    (copy / "synth.json").write_text((copy / "synth.json").read_text().replace('"version": ', '"version": -', 1))
+    assert not is_rendered(copy, seed=3)  # another renderer version
+    (copy / "synth.json").write_text("{ damaged")
+    assert not is_rendered(copy)

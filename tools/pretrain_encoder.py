@@ -37,7 +37,7 @@ from sceneloc.encoders import pretrained_encoder, save_encoder
 from sceneloc.errors import InputError
 from sceneloc.model import (ENCODER_ARCH_KEYS, OUTPUT_STRIDE, Encoder, autocast, encoder_arch, normalise_gray,
                             output_pixel_centers, pick_device)
-from sceneloc.synth import GENERATOR_VERSION, synth_scene
+from sceneloc.synth import is_rendered, synth_scene
 from sceneloc.trainset import TrainingSet, load_training_set
 from sceneloc.training import ARCH, _atomic_torch_save, _crop_affine
 
@@ -49,21 +49,12 @@ def room_size(seed: int) -> tuple[float, float, float]:
     return float(rng.uniform(3.8, 6.0)), float(rng.uniform(3.8, 6.0)), float(rng.uniform(2.4, 3.2))
 
 
-def _rendered(folder: Path, frames: int) -> bool:
-    """Whether ``folder`` holds a room rendered by this renderer with ``frames`` frames (else render again)."""
-    try:
-        meta = json.loads((folder / "synth.json").read_text())
-    except (OSError, ValueError):
-        return False
-    return meta.get("version") == GENERATOR_VERSION and meta.get("frames_per_sequence") == frames
-
-
 def make_data(data: Path, scenes: int, frames: int) -> list[Path]:
     out = []
     for i in tqdm(range(scenes), desc="pretrain: scenes", unit="scene"):
         seed = FIRST_SEED + i
         folder = data / f"room-{seed}"
-        if not _rendered(folder, frames):
+        if not is_rendered(folder, seed=seed, frames_per_sequence=frames, width=320, height=240):
             synth_scene(folder, frames=frames, train_seqs=1, test_seqs=0, width=320, height=240, seed=seed,
                         overwrite=True, progress=False, room_size=room_size(seed))
         out.append(folder)
@@ -174,7 +165,7 @@ def main() -> None:
     torch.manual_seed(args.seed)
     folders = make_data(Path(args.data), args.scenes, args.frames)
     sets = [load_training_set(f, supervision="depth", target_width=320, progress=False) for f in folders]
-    enc = Encoder(arch["encoder_width"], arch["channels"], arch["encoder_last_kernel"]).to(dev).to(memory_format=torch.channels_last)
+    enc = Encoder.from_arch(arch).to(dev).to(memory_format=torch.channels_last)
     opt = torch.optim.AdamW(enc.parameters(), lr=args.lr, weight_decay=1e-4)
     out = Path(args.out)
     ckpt = Path(str(out) + ".ckpt")
