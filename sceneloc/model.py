@@ -32,26 +32,28 @@ class Encoder(nn.Module):
     """Grayscale image (b, 1, h, w), normalised -> features (b, C, h/8, w/8); receptive field 75 px.
 
     ``last_kernel`` 1 makes the last layer a 1x1 convolution (receptive field 59 px): that layer, 256 -> 256
-    channels 3x3, was 42% of the encoder's multiply-adds.
+    channels 3x3, was 42% of the encoder's multiply-adds. ``mid_channels`` (default ``out_channels``) is the
+    width of the layer before it; 128 keeps the receptive field at about half the cost of both layers.
 
     Early downsampling keeps it cheap on a CPU: 640x480 runs in about 16 ms in bf16 on 2 cores.
     """
 
-    def __init__(self, width: int = 16, out_channels: int = 256, last_kernel: int = 3):
+    def __init__(self, width: int = 16, out_channels: int = 256, last_kernel: int = 3, mid_channels: int | None = None):
         super().__init__()
         w = width
+        mid = mid_channels or out_channels
         self.out_channels = out_channels
         self.layers = nn.Sequential(
             conv_bn(1, w, 2), conv_bn(w, 2 * w),  # /2
             conv_bn(2 * w, 4 * w, 2), conv_bn(4 * w, 4 * w),  # /4
             conv_bn(4 * w, 8 * w, 2), conv_bn(8 * w, 8 * w),  # /8
-            conv_bn(8 * w, out_channels), conv_bn(out_channels, out_channels, k=last_kernel),
+            conv_bn(8 * w, mid), conv_bn(mid, out_channels, k=last_kernel),
         )
 
     @classmethod
     def from_arch(cls, arch: dict) -> "Encoder":
         """The encoder an architecture record (``encoder_arch``) describes."""
-        return cls(arch["encoder_width"], arch["channels"], arch["encoder_last_kernel"])
+        return cls(arch["encoder_width"], arch["channels"], arch["encoder_last_kernel"], arch["encoder_mid_channels"])
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.layers(x)
@@ -98,9 +100,9 @@ class SceneCoordNet(nn.Module):
     """Image (b, 1, h, w) normalised grayscale -> world XYZ (b, 3, h/8, w/8) in metres."""
 
     def __init__(self, center=(0.0, 0.0, 0.0), scale: float = 1.0, encoder_width: int = 16, channels: int = 256,
-                 head_hidden: int = 256, encoder_last_kernel: int = 3):
+                 head_hidden: int = 256, encoder_last_kernel: int = 3, encoder_mid_channels: int | None = None):
         super().__init__()
-        self.encoder = Encoder(encoder_width, channels, encoder_last_kernel)
+        self.encoder = Encoder(encoder_width, channels, encoder_last_kernel, encoder_mid_channels)
         self.head = Head(channels, head_hidden)
         self.register_buffer("center", torch.tensor(center, dtype=torch.float32).view(1, 3, 1, 1))
         self.register_buffer("scale", torch.tensor(float(scale)))
@@ -193,20 +195,26 @@ class ModelFile:
         return np.asarray(self.meta["K"], dtype=np.float64)  # intrinsics at train_size
 
 
-ARCH_KEYS = ("encoder_width", "channels", "head_hidden", "encoder_last_kernel")  # SceneCoordNet's sizes
-ENCODER_ARCH_KEYS = ("encoder_width", "channels", "encoder_last_kernel")  # what an encoder file's arch records
-ARCH_DEFAULTS = {"encoder_last_kernel": 3}  # for files written before the key existed
+ARCH_KEYS = ("encoder_width", "channels", "head_hidden", "encoder_last_kernel",
+             "encoder_mid_channels")  # SceneCoordNet's sizes
+ENCODER_ARCH_KEYS = ("encoder_width", "channels", "encoder_last_kernel",
+                     "encoder_mid_channels")  # what an encoder file's arch records
+
+
+def _with_defaults(arch: dict) -> dict:
+    """``arch`` with the values files written before a key existed mean."""
+    return {"encoder_last_kernel": 3, "encoder_mid_channels": arch["channels"], **arch}
 
 
 def arch_kwargs(arch: dict) -> dict:
     """SceneCoordNet's size arguments from a model's ``arch`` record."""
-    arch = {**ARCH_DEFAULTS, **arch}
+    arch = _with_defaults(arch)
     return {k: arch[k] for k in ARCH_KEYS}
 
 
 def encoder_arch(encoder_meta: dict) -> dict:
     """The encoder architecture an encoder file's metadata records."""
-    arch = {**ARCH_DEFAULTS, **encoder_meta["arch"]}
+    arch = _with_defaults(encoder_meta["arch"])
     return {k: arch[k] for k in ENCODER_ARCH_KEYS}
 
 

@@ -32,7 +32,7 @@ from .trainset import TrainingSet, load_training_set
 from .warp import map_points, warp_to, with_tilt
 
 ARCH = {"name": "sceneloc-fcn", "version": 1, "encoder": "scratch", "encoder_width": 16, "channels": 256,
-        "head_hidden": 256, "encoder_last_kernel": 3}
+        "head_hidden": 256, "encoder_last_kernel": 3, "encoder_mid_channels": 256}
 
 
 @dataclass

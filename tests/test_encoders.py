@@ -64,18 +64,21 @@ def test_head_only_model_file(tiny_scene, tmp_path, monkeypatch, other_encoder):
 
 
 def test_the_encoder_file_decides_the_network_architecture(tiny_scene, tmp_path, monkeypatch):
-    """An encoder file with a 1x1 last layer gives models with one; files without the record mean 3x3."""
+    """An encoder file with a 1x1 last layer and a narrow layer before it gives models with those; files
+    without the records mean the 3x3, 256-channel layers they were trained with."""
     torch.manual_seed(2)
     enc_file = tmp_path / "k1.pt"
-    encoders.save_encoder(enc_file, Encoder(16, 256, last_kernel=1).eval(),
-                          {"arch": {"encoder_width": 16, "channels": 256, "encoder_last_kernel": 1}})
+    encoders.save_encoder(enc_file, Encoder(16, 256, last_kernel=1, mid_channels=128).eval(),
+                          {"arch": {"encoder_width": 16, "channels": 256, "encoder_last_kernel": 1,
+                                    "encoder_mid_channels": 128}})
     monkeypatch.setenv("SCENELOC_ENCODER_FILE", str(enc_file))
     r = training.train(tiny_scene, tmp_path / "m.pt", minutes=None, iterations=4, supervision="depth",
                        encoder="finetune", **FAST)
     meta = read_model_payload(r.model_path)["meta"]
-    assert meta["arch"]["encoder_last_kernel"] == 1
+    assert meta["arch"]["encoder_last_kernel"] == 1 and meta["arch"]["encoder_mid_channels"] == 128
     m = load_model(r.model_path)
     assert m.net.encoder.layers[7][0].kernel_size == (1, 1) and m.net.encoder.layers[6][0].kernel_size == (3, 3)
+    assert m.net.encoder.layers[6][0].out_channels == 128 and m.net.encoder.layers[7][0].out_channels == 256
     w, h = meta["train_size"]
     rgb = np.random.default_rng(0).integers(0, 256, (h, w, 3)).astype(np.uint8)
     xyz, uv = predict_coords(m, rgb, np.asarray(meta["K"]))
@@ -85,6 +88,7 @@ def test_the_encoder_file_decides_the_network_architecture(tiny_scene, tmp_path,
     monkeypatch.delenv("SCENELOC_ENCODER_FILE")
     assert encoder_arch(encoders.pretrained_encoder()[2])["encoder_last_kernel"] == 3
     assert encoders.pretrained_encoder()[0].layers[7][0].kernel_size == (3, 3)
+    assert encoders.pretrained_encoder()[0].layers[6][0].out_channels == 256
 
 
 def test_pretrained_head_training_reduces_angle_error(tiny_scene, tmp_path):

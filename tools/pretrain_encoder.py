@@ -142,6 +142,8 @@ def main() -> None:
     ap.add_argument("--resume", action="store_true")
     ap.add_argument("--last-kernel", type=int, choices=[1, 3], default=ARCH["encoder_last_kernel"],
                     help="kernel of the encoder's last layer (1: a third fewer multiply-adds, receptive field 59 px)")
+    ap.add_argument("--mid-channels", type=int, default=ARCH["encoder_mid_channels"],
+                    help="channels of the layer before the last (128: about half the cost of the last two layers)")
     ap.add_argument("--init", default=None,
                     help="start from this encoder file (e.g. the shipped one) instead of random weights")
     args = ap.parse_args()
@@ -149,6 +151,7 @@ def main() -> None:
         ap.error("--soft-m and --neighbour-m exclude each other")
     arch = {k: ARCH[k] for k in ENCODER_ARCH_KEYS}
     arch["encoder_last_kernel"] = args.last_kernel
+    arch["encoder_mid_channels"] = args.mid_channels
     init, init_state = None, None
     if args.init:  # checked before minutes of rendering; its pretraining is recorded in the new metadata
         try:
