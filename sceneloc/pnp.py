@@ -83,7 +83,7 @@ def solve_pose(uv_n2: np.ndarray, xyz_n3: np.ndarray, K: np.ndarray, threshold_p
                iterations: int = DEFAULT_ITERATIONS, confidence: float = DEFAULT_CONFIDENCE,
                flags: int | None = DEFAULT_FLAGS, min_inliers: int = DEFAULT_MIN_INLIERS, refine: bool = True,
                min_spread: float = DEFAULT_MIN_SPREAD, min_inlier_ratio: float = 0.0,
-               seed: int | None = 0, robust_scale: float = ROBUST_SCALE) -> PnPResult:
+               seed: int | None = 0, robust_scale: float = ROBUST_SCALE, lm: bool = True) -> PnPResult:
     """cam_from_world from pixel coordinates (n, 2) and world points (n, 3), robust to outliers.
 
     ``threshold_px`` is the inlier threshold in pixels of the given uv. Non-finite correspondences are
@@ -93,7 +93,8 @@ def solve_pose(uv_n2: np.ndarray, xyz_n3: np.ndarray, K: np.ndarray, threshold_p
     ``min_inliers`` inliers or a smaller fraction than ``min_inlier_ratio`` of all correspondences given,
     inliers that are degenerate (their 3D points spread along less than two axes by
     ``min_spread`` times their median depth), or a non-finite or non-rigid pose, is ``ok=False`` with a reason.
-    ``seed`` fixes OpenCV's RNG so that results are repeatable (None leaves it alone).
+    ``seed`` fixes OpenCV's RNG so that results are repeatable (None leaves it alone). ``lm=False`` skips the
+    Levenberg-Marquardt rounds and goes from RANSAC straight to the robust refinement.
     """
     uv_n2 = np.asarray(uv_n2, dtype=np.float64).reshape(-1, 2)
     xyz_n3 = np.asarray(xyz_n3, dtype=np.float64).reshape(-1, 3)
@@ -133,7 +134,7 @@ def solve_pose(uv_n2: np.ndarray, xyz_n3: np.ndarray, K: np.ndarray, threshold_p
     inliers = err < threshold_px
     t1 = time.perf_counter()
     if refine and inliers.sum() >= 4:
-        for _ in range(2):  # refine, re-collect inliers, refine again only if they changed
+        for _ in range(2 if lm else 0):  # refine, re-collect inliers, refine again only if they changed
             r, t = rvec_tvec_from_cam_from_world(cam_from_world)
             # (3, 1) vectors: OpenCV silently skips the refinement when given flat (3,) arrays
             r, t = cv2.solvePnPRefineLM(np.ascontiguousarray(xyz[inliers]), np.ascontiguousarray(uv[inliers]), K,

@@ -317,7 +317,9 @@ def _run_phase(kind: str, phase: int, net: SceneCoordNet, ctx: dict, state: dict
             prm.requires_grad_(False)
         params, lr0 = list(net.head.parameters()), cfg.head_lr
         net.head.train()
-    opt = torch.optim.AdamW(params, lr=lr0, weight_decay=1e-4)
+    # fused: one kernel for all parameters; the end-to-end step's optimiser update took 4.4 instead of 11-12 ms
+    # (2 threads, CPU without bf16)
+    opt = torch.optim.AdamW(params, lr=lr0, weight_decay=1e-4, fused=dev.type in ("cpu", "cuda"))
     if saved is not None and "opt" in saved:
         opt.load_state_dict(saved["opt"])
 

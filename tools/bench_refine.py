@@ -2,7 +2,9 @@
 
 Predicts scene coordinates once per test frame, then solves each frame's pose with every variant:
 ``lm`` (RANSAC + LM only, ``robust_scale=0``), ``cauchy`` (the default: + pycolmap refinement with a Cauchy
-loss), ``cauchy_s<k>`` (other loss scales, as fractions of the threshold) and ``loransac`` (pycolmap's
+loss), ``cauchy_s<k>`` (other loss scales, as fractions of the threshold), ``cauchy_without_lm`` (RANSAC, then
+the Cauchy refinement alone: on the 300 test frames of the default room with a 10-minute model, 80.0% within
+5 cm / 5 deg against the default's 86.7%, since the LM rounds also re-collect the inliers) and ``loransac`` (pycolmap's
 LO-RANSAC + refinement instead of OpenCV's RANSAC).
 
     python tools/bench_refine.py runs/bench_train/model_finetune_depth_10min.pt /work/room640 --max-test 150
@@ -52,7 +54,7 @@ def main() -> None:
         rgb = scene.load_color(f)
         preds.append((*predict_coords(model, rgb, scene.K), rgb.shape[1], rgb.shape[0]))
     variants = {"lm": dict(robust_scale=0.0), "cauchy": {}, "cauchy_s0.1": dict(robust_scale=0.1),
-                "cauchy_s0.5": dict(robust_scale=0.5)}
+                "cauchy_s0.5": dict(robust_scale=0.5), "cauchy_without_lm": dict(lm=False)}
     gt = [f.cam_from_world for f in frames]
     print("| variant | 2cm/2° | 5cm/5° | 10cm/10° | median | solve ms |\n|---|---|---|---|---|---|")
     for name in [*variants, "loransac"]:
