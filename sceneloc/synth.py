@@ -390,6 +390,10 @@ def _rendered(room: Room, seed: int, room_size, K: np.ndarray, width: int, heigh
         for (s, i0), frames in zip(keys, pool.imap(_worker_render, tasks)):
             for j, (rgb, depth) in enumerate(frames):
                 yield s, i0 + j, rgb, depth
+        # let the workers exit by themselves: the pool's exit terminates them with SIGTERM, and pycolmap's
+        # (glog's) signal handler, imported with sceneloc, then prints a stack trace for each into the user's log
+        pool.close()
+        pool.join()
 
 
 def is_rendered(folder: str | Path, **params) -> bool:

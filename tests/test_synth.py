@@ -74,6 +74,19 @@ def test_parallel_rendering_gives_the_same_scene(tmp_path):
     assert (a / "seq-02/frame-000029.pose.txt").read_text() == (b / "seq-02/frame-000029.pose.txt").read_text()
 
 
+def test_parallel_rendering_ends_its_workers_quietly(tmp_path):
+    """Workers must exit on their own: a SIGTERM makes pycolmap's signal handler print a stack trace per worker."""
+    import subprocess
+    import sys
+
+    code = (f"from sceneloc.synth import synth_scene; synth_scene({str(tmp_path / 's')!r}, frames=30, train_seqs=1, "
+            "test_seqs=1, width=32, height=24, progress=False, workers=2)")
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr[-2000:]
+    assert "SIGTERM" not in run.stderr and "Aborted" not in run.stderr, run.stderr[-2000:]
+    assert (tmp_path / "s" / "seq-02" / "frame-000029.color.png").is_file()
+
+
 def test_embree_and_numpy_ray_casters_agree():
     """The renderer's embree path (hit and depth from one embree query) against trimesh's pure-numpy caster."""
     from sceneloc import synth
