@@ -146,7 +146,15 @@ def test_other_image_sizes_use_scaled_intrinsics(tiny_scene, small_model):
     r = loc.localize(rgb)  # no K: the model's training camera, scaled to the same aspect ratio
     assert r.intrinsics_source == "model" and np.allclose(r.K, np.diag([2, 2, 1]) @ scene.K)
     assert r.ok, r.reason
-    assert pose_error(r.cam_from_world, f.cam_from_world)[0] < 0.3
+    # the network sees the image resized back to the model's 160x120, so with the right intrinsics the pose is the
+    # one of that resampled image at its own size with the scene's K. (Against the truth, a model this coarse is
+    # sensitive to the resampling's blur: 0.36 m for this frame on an AMD EPYC, 0.06-0.19 m at its own size.)
+    resampled = cv2.resize(rgb, (160, 120), interpolation=cv2.INTER_AREA)
+    native = loc.localize(resampled, K=scene.K)
+    assert native.ok, native.reason
+    dt, dr = pose_error(r.cam_from_world, native.cam_from_world)
+    assert dt < 1e-3 and dr < 0.05, (dt, dr)
+    assert pose_error(r.cam_from_world, f.cam_from_world)[0] < 0.5
 
 
 def test_trainer_model_through_the_cli(tiny_scene, tmp_path):
