@@ -57,7 +57,11 @@ class TrainConfig:
     # Not with --supervision none: there the warm-up head only learns the constant-depth prior, and at 10 minutes
     # poses only measured 76.7% with it, 83.3% without
     head_warmup: float = 0.1
-    head_batch: int = 4096  # buffer cells per head step, drawn from all views
+    # buffer cells per head step, drawn from all views. The head phase is compute-bound on a CPU, and more, smaller
+    # steps learn more in its time: 5 minutes of it after the same warm-up and end-to-end phases (the default room,
+    # 300 test frames, 2 threads, no AMX) gave 83.0% within 5cm/5deg with 4096 cells (3360 steps), 86.3% with 2048,
+    # 90.3% with 1024, 92.3% with 512 (18787 steps; median 1.44 cm) and 95.0% with 256 (median 1.79 cm)
+    head_batch: int = 512
     head_hidden: int = 256  # width of the head's 1x1 convolutions
     head_lr: float = 3e-3
     # copies of every view in the buffer (the first unaugmented); None: 2 on CUDA or a CPU with native bf16, else 1.

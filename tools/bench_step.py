@@ -3,7 +3,7 @@
 Training accuracy per minute follows the step rate, and the step rate differs several-fold between CPUs:
 bf16 autocast is fast only with native bf16 (AMX or AVX-512 BF16), so sceneloc uses it only there
 (``sceneloc.model.cpu_has_fast_bf16``). Prints median milliseconds of: an end-to-end training step (8 crops of
-128x128, forward, backward, AdamW), a head step on 4096 buffer cells, the encoder on one 320x240 view (one
+128x128, forward, backward, AdamW), a head step on 4096 buffer cells (sceneloc uses 512), the encoder on one 320x240 view (one
 view of the feature buffer) and the network on one 320x240 query, the last two also with BatchNorm folded into
 the convolutions (``_folded``, what sceneloc runs), for each precision and thread count.
 
