@@ -192,6 +192,18 @@ def scene_loss(xyz, frame, uv, target, depth, valid, ts: TrainingSet, tens, p: f
     return loss, ang, tau
 
 
+def new_state(kinds, phase: int = 0) -> dict:
+    """Fresh progress of a training whose phases are ``kinds``, starting at ``phase`` (checkpointed as is)."""
+    return {"phase": phase, "step": 0, "elapsed": 0.0, "tau_start": None, "phase_step": 0, "phase_elapsed": 0.0,
+            "phases": list(kinds), "phase_steps": [0] * len(kinds)}
+
+
+def phase_context(ts: TrainingSet, cfg: TrainConfig, dev: torch.device) -> dict:
+    """What every phase's steps read: the views, their cameras on ``dev``, the config and the loss's scales."""
+    return {"ts": ts, "tens": ts.camera_tensors(dev), "cfg": cfg, "px": ts.images[0].shape[1] / 640.0, "dev": dev,
+            "prior_depth": cfg.prior_depth_m or ts.typical_depth()}
+
+
 def train(scene: str | Path, model_path: str | Path, minutes: float | None = 10.0, iterations: int | None = None,
           supervision: str = "auto", device: str = "auto", resume: bool = False, seed: int = 0,
           progress: bool = True, **options) -> TrainResult:
@@ -255,8 +267,7 @@ def _train(scene, model_path, minutes, iterations, supervision, device, resume, 
     if ts.supervision == "none":
         warmup = 0.0
     shares = (warmup, 1.0 - cfg.head_fraction - warmup, cfg.head_fraction)
-    state = {"phase": 0, "step": 0, "elapsed": 0.0, "tau_start": None, "phase_step": 0, "phase_elapsed": 0.0,
-             "phases": list(kinds)}
+    state = new_state(kinds)
     ckpt = checkpoint_path(model_path)
     saved = None
     if resume:
@@ -269,8 +280,7 @@ def _train(scene, model_path, minutes, iterations, supervision, device, resume, 
         state = saved["state"]
     state.setdefault("phase_steps", [0] * len(kinds))  # checkpoints from before phase_steps lack it
     W, H = ts.images[0].shape[1], ts.images[0].shape[0]
-    ctx = {"ts": ts, "tens": ts.camera_tensors(dev), "cfg": cfg, "px": W / 640.0, "dev": dev,
-           "prior_depth": cfg.prior_depth_m or ts.typical_depth()}
+    ctx = phase_context(ts, cfg, dev)
     recent: dict = {"loss": [], "inl": []}
     for phase in range(len(kinds)):
         if phase < state["phase"] or shares[phase] == 0:

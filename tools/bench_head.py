@@ -4,8 +4,8 @@ One full training's score varies by several points from run to run, since on a s
 end-to-end phase gets a varying number of steps. This holds that phase fixed: it trains the warm-up and
 end-to-end phases once (``--base``, reused when the file exists; 5 minutes are what a 10-minute default
 training spends before its head phase), then runs the head phase alone for ``--seconds`` once per option set,
-each from the same encoder and head, and scores every result on the scene's test frames with
-``sceneloc.Localizer``. Writes OUT/bench_head.json and OUT/bench_head.md.
+each from the same encoder and head, and scores every result on the scene's test frames as
+``tools/bench_train.py`` does. Writes OUT/bench_head.json and OUT/bench_head.md.
 
     python tools/bench_head.py runs/room --base runs/e2e.pt --seconds 300 \\
         --option head_batch=4096 --option head_batch=512 --option head_batch=512,head_lr=0.002
@@ -17,14 +17,13 @@ import json
 import time
 from pathlib import Path
 
-import numpy as np
 import torch
 
+from bench_train import evaluate  # tools/ is on the path when this script runs
 from sceneloc.data import load_scene
-from sceneloc.localize import Localizer
-from sceneloc.metrics import frame_errors, json_safe, summarize
+from sceneloc.metrics import json_safe
 from sceneloc.model import load_model, save_model
-from sceneloc.training import TrainConfig, _run_phase, train
+from sceneloc.training import TrainConfig, _run_phase, new_state, phase_context, train
 from sceneloc.trainset import load_training_set
 
 
@@ -47,13 +46,9 @@ def head_phase(base: Path, scene: Path, out: Path, seconds: float, seed: int, **
     cfg.buffer_passes = cfg.buffer_passes or 1
     ts = load_training_set(scene, supervision=mf.meta["supervision"], scale=None, target_width=mf.meta["train_size"][0],
                            progress=False)
-    dev = torch.device("cpu")
-    ctx = {"ts": ts, "tens": ts.camera_tensors(dev), "cfg": cfg, "px": ts.images[0].shape[1] / 640.0, "dev": dev,
-           "prior_depth": ts.typical_depth()}
-    state = {"phase": 2, "step": 0, "elapsed": 0.0, "tau_start": None, "phase_step": 0, "phase_elapsed": 0.0,
-             "phases": ["head", "e2e", "head"], "phase_steps": [0, 0, 0]}
-    _run_phase("head", 2, net, ctx, state, seconds, None, out.with_name(out.name + ".ckpt"), None,
-               {"loss": [], "inl": []}, True)
+    state = new_state(("head", "e2e", "head"), phase=2)  # train()'s phases, from the head phase on the buffer
+    _run_phase("head", 2, net, phase_context(ts, cfg, torch.device("cpu")), state, seconds, None,
+               out.with_name(out.name + ".ckpt"), None, {"loss": [], "inl": []}, True)
     meta = dict(mf.meta, training=dict(mf.meta["training"], head_only=dict(options, seconds=seconds,
                                                                             steps=state["phase_steps"][2])))
     save_model(out, net.eval(), meta)
@@ -84,11 +79,7 @@ def main() -> None:
         steps = head_phase(args.base, args.scene, model, args.seconds, args.seed, **options)[2]
         wall = time.perf_counter() - t0
         torch.set_num_threads(args.threads)
-        loc = Localizer(model, device="cpu")
-        res = [loc.localize(f.color_path, K=scene.K, name=f.name) for f in scene.test]
-        t_m, r_deg = frame_errors([r.cam_from_world if r.ok else None for r in res], [f.cam_from_world for f in scene.test])
-        row = dict(option=text or "(defaults)", steps=steps, train_s=wall,
-                   **summarize(t_m, r_deg, [r.time_ms for r in res], None, model.stat().st_size))
+        row = dict(option=text or "(defaults)", steps=steps, train_s=wall, **evaluate(model, scene, scene.test))
         rows.append(row)
         print(f"{row['option']}: {steps} steps, {100 * row['acc_5cm_5deg']:.1f}% within 5cm/5deg", flush=True)
     (args.out / "bench_head.json").write_text(json.dumps(json_safe({"scene": str(args.scene), "base": str(args.base),
