@@ -34,6 +34,22 @@ def angle_error_px(xyz_n3, uv_n2, R_n33, t_n3, Kinv_n33, focal_n) -> torch.Tenso
     return chord * focal_n
 
 
+def world_rays(uv_n2, R_n33, t_n3, Kinv_n33) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Camera centres (n, 3), unit viewing directions (n, 3), both in world coordinates, and the length of
+    K^-1 [u, v, 1] (n,): a point at camera depth d on the ray is centre + d * length * direction."""
+    r = rays(uv_n2, Kinv_n33)
+    length = r.norm(dim=1)
+    centre = -torch.einsum("nji,nj->ni", R_n33, t_n3)  # -R^T t
+    return centre, torch.einsum("nji,nj->ni", R_n33, r / length[:, None]), length
+
+
+def angle_error_world_px(xyz_n3, centre_n3, ray_n3, focal_n) -> torch.Tensor:
+    """:func:`angle_error_px` from :func:`world_rays`: the same chord, since a rotation keeps lengths, in four
+    fewer operations per cell (the head phase's steps are small enough for that to count)."""
+    d = xyz_n3 - centre_n3
+    return (ray_n3 - d / d.norm(dim=1, keepdim=True).clamp_min(1e-6)).norm(dim=1) * focal_n
+
+
 def coord_error_px(xyz_n3, target_n3, depth_n, focal_n) -> torch.Tensor:
     """3D distance to the target as the pixel shift it would cause at the target's depth."""
     return (xyz_n3 - target_n3).norm(dim=1) * focal_n / depth_n.clamp_min(0.1)

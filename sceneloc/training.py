@@ -25,7 +25,7 @@ from . import __version__
 from .atomic import atomic_path
 from .errors import InputError
 from .encoders import ENCODERS, FROM_PRETRAINED, FROZEN, fit_batchnorm, pretrained_encoder
-from .losses import angle_error_px, coord_error_px, robust, tau_schedule
+from .losses import angle_error_px, angle_error_world_px, coord_error_px, robust, tau_schedule, world_rays
 from .model import (OUTPUT_STRIDE, SceneCoordNet, arch_kwargs, autocast, cpu_has_fast_bf16, encoder_arch, normalise_gray,
                     pick_device, save_model)
 from .trainset import TrainingSet, load_training_set
@@ -153,41 +153,62 @@ def checkpoint_path(model_path: Path) -> Path:
     return model_path.with_name(model_path.name + ".ckpt")
 
 
-def scene_loss(xyz, frame, uv, target, depth, valid, ts: TrainingSet, tens, p: float, state: dict, cfg: TrainConfig,
-               px: float, prior_depth: float, rng, dev) -> tuple[torch.Tensor, torch.Tensor, float]:
-    """The training loss of predicted coordinates (n, 3) for cells (frame, source pixel, target).
+@dataclass
+class Cells:
+    """Output cells as the losses see them: one row per cell, tensors on the training device."""
+    centre: torch.Tensor  # (n, 3) camera centre of the cell's view, world
+    ray: torch.Tensor  # (n, 3) unit viewing direction of its source pixel, world
+    ray_length: torch.Tensor  # (n,) |K^-1 [u, v, 1]|: camera depth d lies d * ray_length along the ray
+    focal: torch.Tensor  # (n,) pixels
+    target: torch.Tensor  # (n, 3) world target, NaN where none
+    depth: torch.Tensor  # (n,) camera depth of the target (1 where none)
+    frame: np.ndarray  # (n,) view index, for multi-view track lookups
+    uv: np.ndarray  # (n, 2) source pixel
 
-    Returns (loss, angle errors of the valid cells in px, soft-clamp threshold used).
-    """
-    keep = torch.from_numpy(valid).to(dev)
+    def take(self, idx: np.ndarray) -> "Cells":
+        i = torch.from_numpy(idx).to(self.centre.device)
+        return Cells(self.centre[i], self.ray[i], self.ray_length[i], self.focal[i], self.target[i], self.depth[i],
+                     self.frame[idx], self.uv[idx])
+
+
+def make_cells(frame: np.ndarray, uv: np.ndarray, target: np.ndarray, depth: np.ndarray, tens, dev) -> Cells:
+    """:class:`Cells` of source pixels ``uv`` in views ``frame``, with ``tens`` = the views' camera tensors."""
     f_idx = torch.from_numpy(frame).to(dev)
-    uv_t = torch.from_numpy(uv).float().to(dev)
     R, t, Kinv, focal = (a[f_idx] for a in tens)
-    ang = angle_error_px(xyz, uv_t, R, t, Kinv, focal)[keep]
+    centre, ray, length = world_rays(torch.from_numpy(uv).float().to(dev), R, t, Kinv)
+    return Cells(centre, ray, length, focal, torch.from_numpy(target).float().to(dev),
+                 torch.from_numpy(depth).float().to(dev), frame, uv)
+
+
+def scene_loss(xyz, cells: Cells, ts: TrainingSet, tens, p: float, state: dict, cfg: TrainConfig, px: float,
+               prior_depth: float, rng, dev) -> tuple[torch.Tensor, torch.Tensor, float]:
+    """The training loss of predicted coordinates (n, 3) for ``cells``.
+
+    Returns (loss, angle errors of the cells in px, soft-clamp threshold used).
+    """
+    ang = angle_error_world_px(xyz, cells.centre, cells.ray, cells.focal)
     if state.get("tau_start") is None:
         state["tau_start"] = float(np.clip(ang.median().item(), 50 * px, 1000 * px))
     # the clamp follows the schedule but never drops below the batch's median error: a threshold far below
     # the errors leaves no gradient (tanh saturates), which stalls short CPU runs
     tau = max(tau_schedule(p, state["tau_start"], cfg.tau_end_px * px), float(ang.detach().median()))
     loss = robust(ang, tau).mean()
-    mv = ts.track_views(frame, uv, rng)
-    if mv is not None and valid[mv[0]].any():  # multi-view: the same SfM point's angle in another view
-        ok = valid[mv[0]]
-        cells, f2 = torch.from_numpy(mv[0][ok]).to(dev), torch.from_numpy(mv[1][ok]).to(dev)
-        e_mv = angle_error_px(xyz[cells], torch.from_numpy(mv[2][ok]).float().to(dev), *(a[f2] for a in tens))
+    mv = ts.track_views(cells.frame, cells.uv, rng)
+    if mv is not None:  # multi-view: the same SfM point's angle in another view
+        idx, f2 = torch.from_numpy(mv[0]).to(dev), torch.from_numpy(mv[1]).to(dev)
+        e_mv = angle_error_px(xyz[idx], torch.from_numpy(mv[2]).float().to(dev), *(a[f2] for a in tens))
         loss = loss + robust(e_mv, max(tau, float(e_mv.detach().median()))).mean()
-    tgt = torch.from_numpy(target).float().to(dev)
-    has = torch.isfinite(tgt[:, 0]) & keep
-    if ts.supervision in ("depth", "sfm") and has.any():
+    if ts.supervision in ("depth", "sfm"):
+        has = torch.isfinite(cells.target[:, 0])
         # hand over to the angle loss: weight 1 until `coord_handover` of the phase, then linearly to `coord_weight_end`
         h = cfg.coord_handover
         w3d = 1.0 if p < h else 1.0 - (1.0 - cfg.coord_weight_end) * (p - h) / max(1e-9, 1.0 - h)
-        e3d = coord_error_px(xyz[has], tgt[has], torch.from_numpy(depth).float().to(dev)[has], focal[has])
-        loss = loss + w3d * e3d.mean()  # L1-like: a constant pull however far off
+        e3d = coord_error_px(xyz[has], cells.target[has], cells.depth[has], cells.focal[has])
+        if len(e3d):
+            loss = loss + w3d * e3d.mean()  # L1-like: a constant pull however far off
     elif ts.supervision == "none" and p < 0.15:  # warm start: a constant-depth point along each ray (DSAC*)
-        ray_cam = torch.einsum("nij,nj->ni", Kinv, torch.cat([uv_t, torch.ones_like(uv_t[:, :1])], 1))
-        prior = torch.einsum("nji,nj->ni", R, ray_cam * prior_depth - t)  # R^T (X - t)
-        e0 = coord_error_px(xyz, prior, torch.full_like(focal, prior_depth), focal)[keep]
+        prior = cells.centre + cells.ray * (prior_depth * cells.ray_length)[:, None]
+        e0 = coord_error_px(xyz, prior, torch.full_like(cells.focal, prior_depth), cells.focal)
         loss = loss + (1 - p / 0.15) * robust(e0, 1000 * px).mean()
     return loss, ang, tau
 
@@ -327,6 +348,8 @@ def _run_phase(kind: str, phase: int, net: SceneCoordNet, ctx: dict, state: dict
         if state["phase_step"] == 0:  # building the buffer is part of the budget
             state["elapsed"] += time.monotonic() - t0
             state["phase_elapsed"] += time.monotonic() - t0
+        # each cell's geometry once, not per step: at 512 cells a step is small enough for that to count
+        buf_cells = make_cells(buf.frame, buf.uv, buf.target, buf.depth, ctx["tens"], dev)
         for prm in net.encoder.parameters():
             prm.requires_grad_(False)
         params, lr0 = list(net.head.parameters()), cfg.head_lr
@@ -356,20 +379,19 @@ def _run_phase(kind: str, phase: int, net: SceneCoordNet, ctx: dict, state: dict
             for gparam in opt.param_groups:
                 gparam["lr"] = lr
             if kind == "e2e":
-                imgs, frame, uv, target, depth, valid = make_batch(ts, rng, cfg.batch, cfg.crop, tilt_deg=cfg.tilt_deg)
+                imgs, frame, uv, target, depth, inside = make_batch(ts, rng, cfg.batch, cfg.crop, tilt_deg=cfg.tilt_deg)
                 x = torch.from_numpy(imgs)[:, None].to(dev).contiguous(memory_format=torch.channels_last)
                 with autocast(dev):
                     pred = net(x)
-                xyz = pred.float().permute(0, 2, 3, 1).reshape(-1, 3)
+                xyz = pred.float().permute(0, 2, 3, 1).reshape(-1, 3)[torch.from_numpy(inside).to(dev)]
+                cells = make_cells(frame[inside], uv[inside], target[inside], depth[inside], ctx["tens"], dev)
             else:
                 sel = rng.integers(0, len(buf), cfg.head_batch)
-                frame, uv, target, depth = buf.frame[sel], buf.uv[sel], buf.target[sel], buf.depth[sel]
-                valid = np.ones(len(sel), bool)
+                cells = buf_cells.take(sel)
                 with autocast(dev):
                     out = head_flat(net.head, buf.features[torch.from_numpy(sel)].to(dev).float())  # bf16 store
                 xyz = out.float() * net.scale + net.center.view(1, 3)
-            loss, ang, tau = scene_loss(xyz, frame, uv, target, depth, valid, ts, ctx["tens"], p, state, cfg, px,
-                                        ctx["prior_depth"], rng, dev)
+            loss, ang, tau = scene_loss(xyz, cells, ts, ctx["tens"], p, state, cfg, px, ctx["prior_depth"], rng, dev)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
@@ -379,9 +401,9 @@ def _run_phase(kind: str, phase: int, net: SceneCoordNet, ctx: dict, state: dict
             state["elapsed"] += now - t_prev
             state["phase_elapsed"] += now - t_prev
             t_prev = now
-            recent["loss"] = (recent["loss"] + [loss.item()])[-50:]
-            recent["inl"] = (recent["inl"] + [(ang < 10 * px).float().mean().item()])[-50:]
-            if state["phase_step"] % 10 == 0:
+            if state["phase_step"] % 10 == 1 or not recent["loss"]:  # every 10 steps: each costs a share of a head step
+                recent["loss"] = (recent["loss"] + [loss.item()])[-50:]
+                recent["inl"] = (recent["inl"] + [(ang < 10 * px).float().mean().item()])[-50:]
                 bar.n = int(1000 * frac())
                 bar.set_postfix_str(f"it={state['phase_step']} loss={np.mean(recent['loss']):.1f} "
                                     f"inl10px={np.mean(recent['inl']):.2f} tau={tau:.1f}px")

@@ -60,3 +60,28 @@ def test_robust_and_schedule():
     assert tau_schedule(0, 50, 2) == 50 and tau_schedule(1, 50, 2) == 2
     assert 2 < tau_schedule(0.5, 50, 2) < 50
     assert np.isclose(tau_schedule(0.25, 50, 2), 2 + 48 * 0.5)
+
+
+
+def test_world_rays_give_the_same_angle_error_and_points_on_the_ray():
+    import cv2
+
+    from sceneloc.losses import angle_error_world_px, world_rays
+
+    rng = np.random.default_rng(3)
+    n = 50
+    R = np.stack([cv2.Rodrigues(rng.normal(size=3))[0] for _ in range(n)])
+    t = rng.normal(size=(n, 3))
+    K = np.array([[500.0, 0, 320], [0, 480.0, 240], [0, 0, 1]])
+    uv = rng.uniform(0, 640, (n, 2))
+    xyz = rng.normal(size=(n, 3)) * 2
+    R_t, t_t, uv_t, xyz_t = (torch.tensor(a, dtype=torch.float64) for a in (R, t, uv, xyz))
+    Kinv = torch.linalg.inv(torch.tensor(K)).expand(n, 3, 3)
+    focal = torch.full((n,), 490.0, dtype=torch.float64)
+    centre, ray, length = world_rays(uv_t, R_t, t_t, Kinv)
+    expected = angle_error_px(xyz_t, uv_t, R_t, t_t, Kinv, focal)
+    assert torch.allclose(angle_error_world_px(xyz_t, centre, ray, focal), expected, atol=1e-9)
+    assert expected.max() > 100  # random points: far from their rays, so the check is not trivially zero
+    # a point at camera depth 2.5 on the ray projects back to its pixel, at that depth
+    X = np.einsum("nij,nj->ni", R, (centre + 2.5 * length[:, None] * ray).numpy()) + t
+    assert np.allclose(X[:, 2], 2.5) and np.allclose(X[:, :2] / X[:, 2:] @ K[:2, :2].T + K[:2, 2], uv)
