@@ -123,3 +123,17 @@ def test_robust_refinement_resists_inliers_that_are_off(tiny_scene):
     good = ~off & np.isfinite(xyz).all(1)
     assert np.median(robust.reprojection_errors_px[good]) < 0.5 * np.median(plain.reprojection_errors_px[good])
     assert pose_error(robust.cam_from_world, gt)[0] < 0.5 * pose_error(plain.cam_from_world, gt)[0]
+
+
+def test_inlier_spread_is_the_second_principal_deviation():
+    from sceneloc.pnp import inlier_spread
+
+    rng = np.random.default_rng(0)
+    # points in the camera frame: std 0.5 m along x, 0.2 m along y, 0.01 m along z, 3 m ahead
+    X = rng.normal(size=(400, 3)) * [0.5, 0.2, 0.01] + [0, 0, 3.0]
+    spread, depth = inlier_spread(X, np.eye(4))
+    assert spread == pytest.approx(np.std(X[:, 1], ddof=1), rel=0.02)
+    assert depth == pytest.approx(np.median(X[:, 2]))
+    # points on a line have no second axis
+    line = np.outer(np.linspace(-1, 1, 50), [1.0, 2.0, 0.5]) + [0, 0, 3.0]
+    assert inlier_spread(line, np.eye(4))[0] < 1e-6
