@@ -62,7 +62,6 @@ def test_robust_and_schedule():
     assert np.isclose(tau_schedule(0.25, 50, 2), 2 + 48 * 0.5)
 
 
-
 def test_world_rays_give_the_same_angle_error_and_points_on_the_ray():
     import cv2
 
