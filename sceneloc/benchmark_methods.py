@@ -47,7 +47,7 @@ def _localize_all(scene: Scene, run: MethodRun, localize_fn, progress: bool) -> 
 
 def run_sceneloc(scene: Scene, train_source: Path, model_path: Path, reuse: bool, minutes: float | None,
                  iterations: int | None, device: str, progress: bool, extra_build_s: float = 0.0,
-                 threads: int | None = None, before_queries=None) -> MethodRun:
+                 threads: int | None = None, before_queries=None, precision: str = "auto") -> MethodRun:
     """Train (or reuse) a model, then localize every test frame. ``before_queries()`` runs between the two."""
     from .localize import Localizer
 
@@ -71,7 +71,8 @@ def run_sceneloc(scene: Scene, train_source: Path, model_path: Path, reuse: bool
     run.map_bytes = model_path.stat().st_size
     if before_queries is not None:
         before_queries()
-    localizer = Localizer(model_path, device=device)
+    localizer = Localizer(model_path, device=device, precision=precision)
+    run.notes.append(f"queries with the encoder in {localizer.precision}")
 
     def fn(image):
         r = localizer.localize(image, K=scene.K)

@@ -32,6 +32,7 @@ MAX_CENTER_DISTANCE_SCALES = 10.0  # a camera this many scene radii from the sce
 # right ones from a decent model 25-50%. Below 5% a pose is what chance gives, not a localization.
 DEFAULT_MIN_INLIER_RATIO = 0.05
 MIN_SPREAD_SCALES = 0.01  # inlier points spanning less than 1% of the scene radius cannot fix a pose
+PRECISIONS = ("auto", "int8", "fp32")  # of the encoder at query time (Localizer)
 
 
 def threshold_for_width(threshold_px_640: float, width: int) -> float:
@@ -107,17 +108,22 @@ class Localizer:
     """Load a model once, then localize images one by one.
 
     ``threshold_px`` is the RANSAC inlier threshold at 640-pixel image width (scaled to each image).
+    ``precision`` "auto" runs the encoder in int8 on a CPU when the model file has its calibration
+    (:mod:`sceneloc.int8`), else in fp32; "int8" requires it; "fp32" never uses it. The chosen one is
+    ``self.precision``.
     """
 
     def __init__(self, model_path: str | Path, device: str = "auto", threshold_px: float = DEFAULT_THRESHOLD_PX,
                  iterations: int | None = None, min_inliers: int | None = None,
-                 min_inlier_ratio: float = DEFAULT_MIN_INLIER_RATIO, camera: CameraOption | None = None):
+                 min_inlier_ratio: float = DEFAULT_MIN_INLIER_RATIO, camera: CameraOption | None = None,
+                 precision: str = "auto"):
         from .model import load_model, pick_device
         from . import pnp
 
         self.device = pick_device(device)
         self.model_path = Path(model_path)
         self.model = load_model(model_path, self.device)
+        self.precision = _pick_precision(precision, self.model, self.device, self.model_path)
         self.threshold_px = float(threshold_px)
         self.iterations = iterations or pnp.DEFAULT_ITERATIONS
         self.min_inliers = pnp.DEFAULT_MIN_INLIERS if min_inliers is None else min_inliers
@@ -182,7 +188,7 @@ class Localizer:
 
         h, w = rgb.shape[:2]
         t1 = time.perf_counter()
-        xyz, uv = predict_coords(self.model, rgb, K)
+        xyz, uv = predict_coords(self.model, rgb, K, int8=self.precision == "int8")
         t2 = time.perf_counter()
         thr = threshold_for_width(self.threshold_px, w)
         r = solve_pose(uv, xyz, K, threshold_px=thr, iterations=self.iterations, min_inliers=self.min_inliers,
@@ -212,6 +218,28 @@ class Localizer:
             return (f"implausible pose: the {r.num_inliers} inlier points span only {100 * spread:.1f} cm "
                     f"(scene radius about {self._scale:.1f} m)")
         return ""
+
+
+def _pick_precision(precision: str, model, device, path: Path) -> str:
+    """"int8" or "fp32" for a Localizer (see its docstring); InputError when "int8" cannot be had."""
+    from . import int8
+
+    if precision not in PRECISIONS:
+        raise InputError(f"precision {precision!r}: must be one of {', '.join(PRECISIONS)}")
+    why = ("the model file has no int8 calibration (trained by an older sceneloc)" if not model.meta.get("int8")
+           else f"this torch has no {int8.ENGINE} int8 kernels" if not int8.available()
+           else "int8 queries run on a CPU only" if device.type != "cpu" else "")
+    if precision == "int8" and why:
+        raise InputError(f"{path}: --precision int8: {why}; use --precision fp32")
+    if precision == "fp32" or why:
+        return "fp32"
+    try:
+        model.int8_encoder  # built here, so that a record that does not fit fails now and not per image
+    except ValueError as e:
+        if precision == "int8":
+            raise InputError(f"{path}: --precision int8: {e}") from None
+        return "fp32"
+    return "int8"
 
 
 def _check_array(image: np.ndarray) -> np.ndarray:
@@ -283,6 +311,9 @@ def add_parser(sub) -> None:
     p.add_argument("--threads", type=int, default=None,
                    help="CPU threads for the network (default: torch's choice); on cores shared with other jobs "
                         "1 can be much faster (tools/bench_localize.py)")
+    p.add_argument("--precision", choices=PRECISIONS, default="auto",
+                   help="the encoder's arithmetic: auto = int8 on a CPU when the model has its calibration "
+                        "(faster, within about a frame in 300 of fp32's accuracy), else fp32")
     add_device_argument(p)
     p.set_defaults(func=run)
 
@@ -307,7 +338,7 @@ def run(args) -> int:
     if not 0 <= args.min_inlier_ratio < 1:
         raise InputError(f"--min-inlier-ratio {args.min_inlier_ratio:g}: must be in [0, 1)")
     loc = Localizer(args.model, device=args.device, threshold_px=args.threshold, iterations=args.iterations,
-                    min_inlier_ratio=args.min_inlier_ratio, camera=camera)
+                    min_inlier_ratio=args.min_inlier_ratio, camera=camera, precision=args.precision)
     results = []
     show = len(queries) > 1 and sys.stderr.isatty()
     for q in tqdm(queries, desc="localize", unit="img", disable=not show):

@@ -178,6 +178,7 @@ class ModelFile:
     net: SceneCoordNet
     meta: dict = field(default_factory=dict)
     _inference_net: SceneCoordNet | None = field(default=None, repr=False)
+    _int8_encoder: nn.Module | None = field(default=None, repr=False)
 
     @property
     def inference_net(self) -> SceneCoordNet:
@@ -185,6 +186,17 @@ class ModelFile:
         if self._inference_net is None:
             self._inference_net = fuse_conv_bn(self.net)
         return self._inference_net
+
+    @property
+    def int8_encoder(self) -> nn.Module:
+        """The encoder in int8 for CPU queries (:mod:`sceneloc.int8`), built once; ValueError without a record."""
+        if self._int8_encoder is None:
+            from . import int8
+
+            if not self.meta.get("int8"):
+                raise ValueError("the model file has no int8 calibration")
+            self._int8_encoder = int8.quantized_encoder(self.inference_net.encoder, self.meta["int8"])
+        return self._int8_encoder
 
     @property
     def train_size(self) -> tuple[int, int]:
@@ -305,11 +317,13 @@ def describe_model(path: str | Path) -> dict:
 
 
 @torch.no_grad()
-def predict_coords(model: ModelFile, rgb_hw3: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def predict_coords(model: ModelFile, rgb_hw3: np.ndarray, K: np.ndarray,
+                   int8: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """Scene coordinates for an image of any size and camera.
 
     The image is resized so that its focal length matches the training camera's (the scale the network
     learned), the network runs, and each output cell is mapped back to pixel coordinates of the given image.
+    ``int8`` runs the encoder in int8 (CPU; :attr:`ModelFile.int8_encoder`), the head in fp32.
     Returns (xyz_n3 in world metres, uv_n2 in pixels of the given image) for all output cells.
     """
     import cv2
@@ -322,7 +336,11 @@ def predict_coords(model: ModelFile, rgb_hw3: np.ndarray, K: np.ndarray) -> tupl
     net = model.inference_net
     device = next(net.parameters()).device
     x = to_network_input(img).to(device).contiguous(memory_format=torch.channels_last)
-    with autocast(device):
-        coords = net(x)[0].permute(1, 2, 0).reshape(-1, 3).float().cpu().numpy().astype(np.float64)
+    if int8:
+        out = net.head_forward(model.int8_encoder(x.cpu()))
+    else:
+        with autocast(device):
+            out = net(x)
+    coords = out[0].permute(1, 2, 0).reshape(-1, 3).float().cpu().numpy().astype(np.float64)
     uv = output_pixel_centers(nh, nw).reshape(-1, 2) * [w / nw, h / nh]
     return coords, uv

@@ -26,8 +26,8 @@ from .atomic import atomic_path
 from .errors import InputError
 from .encoders import ENCODERS, FROM_PRETRAINED, FROZEN, fit_batchnorm, pretrained_encoder
 from .losses import angle_error_px, angle_error_world_px, coord_error_px, robust, tau_schedule, world_rays
-from .model import (OUTPUT_STRIDE, SceneCoordNet, arch_kwargs, autocast, cpu_has_fast_bf16, encoder_arch, normalise_gray,
-                    pick_device, save_model)
+from .model import (OUTPUT_STRIDE, SceneCoordNet, arch_kwargs, autocast, cpu_has_fast_bf16, encoder_arch, fuse_conv_bn,
+                    normalise_gray, pick_device, save_model)
 from .trainset import TrainingSet, load_training_set
 from .warp import map_points, warp_to, with_tilt
 
@@ -323,6 +323,8 @@ def _train(scene, model_path, minutes, iterations, supervision, device, resume, 
                          "phase_steps": list(state["phase_steps"]),
                          "frames": len(ts.images), "final_loss": float(np.mean(recent["loss"])),
                          "inlier_fraction_10px": float(np.mean(recent["inl"])), "device": str(dev), "seed": cfg.seed}}
+    if state.get("int8"):  # activation ranges for int8 queries on a CPU (sceneloc/int8.py)
+        meta["int8"] = state["int8"]
     nbytes = save_model(model_path, net.eval(), meta)
     ckpt.unlink(missing_ok=True)
     return TrainResult(model_path=model_path, iterations=state["step"], seconds=state["elapsed"],
@@ -345,7 +347,9 @@ def _run_phase(kind: str, phase: int, net: SceneCoordNet, ctx: dict, state: dict
         buf = build_buffer(net.encoder, ts, dev, passes=cfg.buffer_passes, seed=cfg.seed, progress=progress,
                            tilt_deg=cfg.tilt_deg,
                            max_seconds=cfg.buffer_max_share * budget_s if budget_s else None)
-        if state["phase_step"] == 0:  # building the buffer is part of the budget
+        if phase == len(state["phases"]) - 1 and "int8" not in state:  # the encoder is final from here on
+            state["int8"] = _int8_record(net.encoder, ts)
+        if state["phase_step"] == 0:  # building the buffer (and calibrating) is part of the budget
             state["elapsed"] += time.monotonic() - t0
             state["phase_elapsed"] += time.monotonic() - t0
         # each cell's geometry once, not per step: at 512 cells a step is small enough for that to count
@@ -419,6 +423,17 @@ def _run_phase(kind: str, phase: int, net: SceneCoordNet, ctx: dict, state: dict
     state["phase_steps"][phase] = state["phase_step"]
     for prm in net.parameters():
         prm.requires_grad_(True)
+
+
+def _int8_record(encoder: torch.nn.Module, ts: TrainingSet) -> dict | None:
+    """Activation ranges for int8 queries (:mod:`sceneloc.int8`) from evenly spaced training views."""
+    from . import int8
+
+    if not int8.available():
+        return None
+    idx = np.linspace(0, len(ts.images) - 1, min(int8.CALIBRATION_VIEWS, len(ts.images))).round().astype(int)
+    views = [torch.from_numpy(normalise_gray(ts.images[i]))[None, None] for i in idx]
+    return int8.calibrate(fuse_conv_bn(encoder), views)
 
 
 # --- CLI -------------------------------------------------------------------------------------------

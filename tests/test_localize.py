@@ -188,6 +188,50 @@ def test_untrained_model_gives_failures_not_poses(tiny_scene, tmp_path):
 
 # --- inputs ----------------------------------------------------------------------------------------
 
+def test_int8_queries_stay_close_to_fp32(tiny_scene, small_model, tmp_path):
+    """The int8 encoder (calibrated on training views) moves the predicted points far less than the model's
+    own error against the depth maps, and localizes the same frames as fp32."""
+    from sceneloc import int8
+    from sceneloc.model import load_model, predict_coords, read_model_payload, write_payload
+
+    if not int8.available():
+        pytest.skip(f"this torch has no {int8.ENGINE} int8 kernels")
+    scene = load_scene(tiny_scene)
+    payload = read_model_payload(small_model)
+    views = [to_network_input(scene.load_color(f)) for f in scene.train[::6]]
+    payload["meta"]["int8"] = int8.calibrate(load_model(small_model).inference_net.encoder, views)
+    path = tmp_path / "int8.pt"
+    write_payload(path, payload)
+    model = load_model(path)
+    s = OUTPUT_STRIDE
+    moved, model_error = [], []
+    for f in scene.test[::5]:
+        rgb = scene.load_color(f)
+        xyz, _ = predict_coords(model, rgb, scene.K)
+        xyz8, _ = predict_coords(model, rgb, scene.K, int8=True)
+        gt = backproject_depth(scene.load_depth(f), scene.K, f.world_from_cam)[s // 2::s, s // 2::s].reshape(-1, 3)
+        ok = np.isfinite(gt).all(1)
+        moved.append(np.linalg.norm(xyz8 - xyz, axis=1)[ok])
+        model_error.append(np.linalg.norm(xyz - gt, axis=1)[ok])
+    moved, model_error = np.median(np.concatenate(moved)), np.median(np.concatenate(model_error))
+    assert moved < 0.25 * model_error, (moved, model_error)
+    fp32 = Localizer(path, device="cpu", threshold_px=float(THRESHOLD), precision="fp32")
+    auto = Localizer(path, device="cpu", threshold_px=float(THRESHOLD))
+    assert fp32.precision == "fp32" and auto.precision == "int8"
+    for f in scene.train[::7]:
+        a, b = fp32.localize(f.color_path), auto.localize(f.color_path)
+        assert a.ok and b.ok, (a.reason, b.reason)
+        assert pose_error(b.cam_from_world, f.cam_from_world)[0] < 0.4
+
+
+def test_int8_needs_a_calibrated_model(tiny_scene, small_model):
+    """A model without an int8 record (this one is not made by sceneloc.train) runs fp32 under auto."""
+    assert Localizer(small_model, device="cpu").precision == "fp32"
+    frame = load_scene(tiny_scene).test[0].color_path
+    line = _one_error_line(run_cli("localize", small_model, frame, "--precision", "int8"))
+    assert str(small_model) in line and "no int8 calibration" in line
+
+
 def test_sequence_folder_gives_colour_frames_only(tiny_scene):
     queries = gather_queries([str(tiny_scene / "seq-01")])
     assert len(queries) == 30 and all(q.name.endswith(".color.png") for q in queries)

@@ -247,6 +247,13 @@ def test_head_warmup_runs_head_then_end_to_end_then_head(tiny_scene, tmp_path, m
     assert r.iterations == 30 and calls == {"batch": 12, "buffer": 2}
     training_meta = read_model_payload(r.model_path)["meta"]["training"]
     assert training_meta["head_warmup"] == 0.3 and training_meta["phase_steps"] == [9, 12, 9]
+    from sceneloc import int8
+
+    if int8.available():  # calibrated once the encoder is final: the input and each int8 layer's output
+        record = read_model_payload(r.model_path)["meta"]["int8"]
+        n_layers = len(load_model(r.model_path).net.encoder.layers)
+        assert len(record["activations"]) == n_layers - int8.FIRST_LAYER + 1
+        assert all(scale > 0 and 0 <= zero_point <= 255 for scale, zero_point in record["activations"])
     with pytest.raises(InputError, match="head_warmup"):
         training.train(tiny_scene, tmp_path / "x.pt", iterations=5, head_warmup=0.6, head_fraction=0.5, **FAST)
 

@@ -5,7 +5,12 @@ Predicts scene coordinates once per test frame, then solves each frame's pose wi
 loss), ``cauchy_s<k>`` (other loss scales, as fractions of the threshold), ``cauchy_without_lm`` (RANSAC, then
 the Cauchy refinement alone: on the 300 test frames of the default room with a 10-minute model, 80.0% within
 5 cm / 5 deg against the default's 86.7%, since the LM rounds also re-collect the inliers) and ``loransac`` (pycolmap's
-LO-RANSAC + refinement instead of OpenCV's RANSAC).
+LO-RANSAC + refinement instead of OpenCV's RANSAC) and ``lm_trimmed`` (the Cauchy step replaced by two more
+OpenCV LM rounds on the inliers within 1/2, then 1/4 of the threshold: a trimmed least squares).
+
+Measured 2026-12-17 (AMD EPYC, 2 threads, all 300 test frames of the default room, five 10- and 5-minute models):
+``lm_trimmed`` took 7 ms a frame against the default's 13 ms, and scored -0.7 to +0.4 points within 5cm/5deg
+of it (-0.3 on average, about one frame in 300), so the Cauchy step stays.
 
     python tools/bench_refine.py runs/bench_train/model_finetune_depth_10min.pt /work/room640 --max-test 150
 """
@@ -14,15 +19,18 @@ from __future__ import annotations
 import argparse
 import time
 
+import cv2
 import numpy as np
 import pycolmap
 import torch
+
+import sceneloc.pnp as pnp
+from sceneloc.geometry import cam_from_world_from_rvec_tvec, rvec_tvec_from_cam_from_world
 
 from sceneloc.data import load_scene
 from sceneloc.localize import DEFAULT_THRESHOLD_PX, threshold_for_width
 from sceneloc.metrics import frame_errors
 from sceneloc.model import load_model, predict_coords
-from sceneloc.pnp import solve_pose
 
 
 def loransac(uv, xyz, K, width, height, thr):
@@ -35,6 +43,20 @@ def loransac(uv, xyz, K, width, height, thr):
     T = np.eye(4)
     T[:3] = out["cam_from_world"].matrix()
     return T
+
+
+def trimmed_lm(cam_from_world, uv, xyz, inliers, K, scale_px, fractions=(0.5, 0.25)):
+    """In place of pnp._robust_refine: LM on the inliers within shrinking fractions of the threshold."""
+    threshold = scale_px / pnp.ROBUST_SCALE
+    for f in fractions:
+        m = pnp.reprojection_errors(uv, xyz, K, cam_from_world) < f * threshold
+        if m.sum() < 20:
+            break
+        r, t = rvec_tvec_from_cam_from_world(cam_from_world)
+        r, t = cv2.solvePnPRefineLM(np.ascontiguousarray(xyz[m]), np.ascontiguousarray(uv[m]), K, None,
+                                    r.reshape(3, 1).copy(), t.reshape(3, 1).copy())
+        cam_from_world = cam_from_world_from_rvec_tvec(r, t)
+    return cam_from_world
 
 
 def main() -> None:
@@ -57,7 +79,9 @@ def main() -> None:
                 "cauchy_s0.5": dict(robust_scale=0.5), "cauchy_without_lm": dict(lm=False)}
     gt = [f.cam_from_world for f in frames]
     print("| variant | 2cm/2° | 5cm/5° | 10cm/10° | median | solve ms |\n|---|---|---|---|---|---|")
-    for name in [*variants, "loransac"]:
+    robust_refine = pnp._robust_refine
+    for name in [*variants, "lm_trimmed", "loransac"]:
+        pnp._robust_refine = trimmed_lm if name == "lm_trimmed" else robust_refine
         est, ms = [], []
         for xyz, uv, w, h in preds:
             thr = threshold_for_width(DEFAULT_THRESHOLD_PX, w)
@@ -65,7 +89,7 @@ def main() -> None:
             if name == "loransac":
                 est.append(loransac(uv, xyz, scene.K, w, h, thr))
             else:
-                r = solve_pose(uv, xyz, scene.K, threshold_px=thr, min_inlier_ratio=0.05, **variants[name])
+                r = pnp.solve_pose(uv, xyz, scene.K, threshold_px=thr, min_inlier_ratio=0.05, **variants.get(name, {}))
                 est.append(r.cam_from_world if r.ok else None)
             ms.append(1000 * (time.perf_counter() - t0))
         t, r = frame_errors(est, gt)
