@@ -17,7 +17,7 @@ from torch import nn
 
 ENGINE = "onednn"
 FIRST_LAYER = 1  # encoder layers before this one run in fp32
-CALIBRATION_VIEWS = 12  # about 4 s on 2 cores (histogram observers); counted in the training budget
+CALIBRATION_VIEWS = 12  # about 1 s on 2 cores at 320x240 (histogram observers); counted in the training budget
 
 
 def available() -> bool:

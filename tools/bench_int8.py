@@ -1,17 +1,25 @@
-"""An int8 encoder for queries: how much faster, how much less accurate (a measurement, not a feature).
+"""An int8 encoder for queries: how much faster, how much less accurate.
 
 Folds a trained model's encoder (conv + BatchNorm + ReLU), quantizes it with PyTorch's eager post-training
 quantization (per-channel int8 weights, per-tensor uint8 activations calibrated on every 20th training view),
-keeps the head in fp32, and scores fp32 against int8 on the test frames with the localizer's RANSAC settings.
+keeps the head in fp32, and scores fp32 against int8 variants on the test frames with the localizer's RANSAC
+settings. The row "shipped" is what ``sceneloc localize`` runs (``sceneloc.int8``, calibrated on 12 views).
 
     python tools/bench_int8.py MODEL SCENE [--max-test 300] [--threads 2]
 
-Measured 2026-12-17 (AMD EPYC without AVX-512, 2 threads, the 10-minute model of the whole default benchmark,
-all 300 test frames of the default room): fp32 94.7% within 5cm/5deg; int8 with the x86 engine 93.3% and with
-oneDNN 94.0%. The int8 coordinates were 0.9 cm from the fp32 ones at the median but 16 cm at the 90th
-percentile. In a separate timing loop the encoder took 18 ms (x86) and 14 ms (oneDNN) against 28 ms in fp32.
-An 8-bit activation range without x86's reduce_range overflowed and gave 6.3%. Not shipped: a point of
-accuracy for 10 ms. The head's input is one shared scale for 256 channels, the likely loss.
+Measured 2026-12-17 (AMD EPYC without AVX-512, 2 threads, all 300 test frames of the default room), on four
+models (three 10-minute, one 5-minute), within 5cm/5deg, fp32 -> int8:
+- all layers, oneDNN: 94.7 -> 94.0, 95.0 -> 95.0, 95.0 -> 94.3, 86.3 -> 84.3%; the coordinates moved by 0.9-1.7 cm
+  (median over all cells) and 16-30 cm at the 90th percentile (cells that are wrong anyway move most);
+  the x86 engine was no better and slower; an exact input scale (the grey levels' own) changed nothing;
+- layers 2-8 (the first layer, 1 -> 16 channels, kept fp32; what ships): 94.3, 94.7, 94.3, 87.7%: -1, -1, -2
+  and +4 frames; the coordinates moved by 0.25-0.39 cm (median), 4 cm (p90);
+- layers 7-8 only: 94.7, 94.7, 94.7, 88.3%; 0.12-0.18 cm.
+A fifth model (the whole default benchmark's, trained with its int8 record): fp32 94.7%, layers 2-8 95.0%, the
+row "shipped" 94.7% (0.28 cm).
+So the first layer's output, 16 channels on one scale, is where int8 loses. The encoder took 13-15 ms in int8
+(oneDNN, layers 2-8) against 27-32 ms in fp32 in the same runs (the machine's speed varied by 2x between runs).
+An 8-bit activation range without the x86 engine's reduce_range overflowed and gave 6.3%.
 """
 from __future__ import annotations
 
@@ -92,6 +100,8 @@ def main() -> None:
                 "int8 onednn, exact input": int8_encoder(net.encoder, calibration, "onednn", exact_input=True),
                 **{f"int8 onednn, layers {a + 1}-{b}": int8_encoder(net.encoder, calibration, "onednn", a, b)
                    for a, b in ((1, 8), (6, 8))}}
+    if model.meta.get("int8"):
+        encoders["shipped (the model's own calibration)"] = model.int8_encoder
     reference = None
     print("| encoder | 2cm/2° | 5cm/5° | 10cm/10° | median | encoder ms | coordinates vs fp32 (median / p90) |")
     print("|---|---|---|---|---|---|---|")
