@@ -266,9 +266,9 @@ def txt_lines(results: list[LocalizationResult]) -> list[str]:
     return lines
 
 
-def to_json(results: list[LocalizationResult], model_path: str, threshold_px: float) -> dict:
+def to_json(results: list[LocalizationResult], model_path: str, threshold_px: float, precision: str | None = None) -> dict:
     return {"format": OUTPUT_FORMAT, "version": OUTPUT_VERSION, "model": str(model_path),
-            "threshold_px_at_640": threshold_px, "localized": sum(r.ok for r in results), "images": len(results),
+            "threshold_px_at_640": threshold_px, "precision": precision, "localized": sum(r.ok for r in results), "images": len(results),
             "results": [r.to_dict() for r in results]}
 
 
@@ -351,12 +351,12 @@ def run(args) -> int:
         print(f"sceneloc: warning: {r.reason}", file=sys.stderr)
     n_ok = sum(r.ok for r in results)
     if args.out:
-        text = json.dumps(to_json(results, args.model, args.threshold), indent=1) + "\n" if fmt == "json" else \
+        text = json.dumps(to_json(results, args.model, args.threshold, loc.precision), indent=1) + "\n" if fmt == "json" else \
             "".join(line + "\n" for line in txt_lines(results))
         write_text_atomic(args.out, text)
         print(f"localized {n_ok}/{len(results)} images -> {args.out}")
     elif args.format == "json":
-        print(json.dumps(to_json(results, args.model, args.threshold), indent=1))
+        print(json.dumps(to_json(results, args.model, args.threshold, loc.precision), indent=1))
     elif args.format == "txt":
         print("\n".join(txt_lines(results)))
     else:

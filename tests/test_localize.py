@@ -95,6 +95,7 @@ def test_output_files_read_back_equal_the_results(tiny_scene, small_model, tmp_p
     names = train_frames + [str(tiny_scene / f.color_path.relative_to(tiny_scene)) for f in scene.test]
     assert [r["image"] for r in doc["results"]] == names  # in the order given; scene folder = test split
     assert doc["images"] == len(names) and doc["localized"] == sum(r["status"] == "ok" for r in doc["results"])
+    assert doc["precision"] == "fp32"  # this model has no int8 calibration
 
     loc = Localizer(small_model, device="cpu", threshold_px=float(THRESHOLD))  # same process: same numbers
     queries = {q.name: q for q in gather_queries([*train_frames, str(tiny_scene)])}
