@@ -356,7 +356,9 @@ def add_parser(sub) -> None:
     order.add_argument("--parallel", dest="parallel", action="store_true", default=argparse.SUPPRESS,
                        help="build the sift map on one core while sceneloc trains on the others (the default "
                             f"with {PARALLEL_MIN_CORES} or more cores)")
-    p.add_argument("--precision", choices=["auto", "int8", "fp32"], default="auto",
+    from .localize import PRECISIONS
+
+    p.add_argument("--precision", choices=PRECISIONS, default="auto",
                    help="sceneloc's query encoder (as `sceneloc localize --precision`)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=run)
