@@ -199,7 +199,8 @@ def run_benchmark(data: str | Path | None = None, out: str | Path = "runs/benchm
                   methods: tuple[str, ...] = METHODS, minutes: float | None = 10.0, iterations: int | None = None,
                   poses: str = "gt", models: str | Path | None = None, device: str = "auto", sfm_mapper: str = "incremental",
                   synthetic: bool = False, frames: int = 300, width: int = 640, height: int = 480, seed: int = 0,
-                  progress: bool = True, parallel: bool | None = None, precision: str = "auto") -> dict:
+                  progress: bool = True, parallel: bool | None = None, precision: str = "auto",
+                  refine: str = "auto") -> dict:
     """Run the benchmark and write its outputs into ``out``; returns the report (as in report.json).
 
     ``data`` is a dataset root or one scene; None (or ``synthetic=True``) renders the default synthetic scene.
@@ -208,7 +209,8 @@ def run_benchmark(data: str | Path | None = None, out: str | Path = "runs/benchm
     that scores are comparable. ``parallel``: build the sift map on one core while sceneloc trains on the
     others (``sceneloc.benchmark_methods.SiftBuild``); False runs them one after the other, each with all
     cores; None (auto) runs them side by side only with at least ``PARALLEL_MIN_CORES`` cores.
-    ``precision`` is sceneloc's query encoder (``Localizer``: auto, int8 or fp32).
+    ``precision`` is sceneloc's query encoder (``Localizer``: auto, int8 or fp32), ``refine`` its last step
+    (``Localizer``: auto, keyframes or none).
     """
     if parallel is None:
         parallel = cpu_threads() >= PARALLEL_MIN_CORES
@@ -237,7 +239,7 @@ def run_benchmark(data: str | Path | None = None, out: str | Path = "runs/benchm
     report: dict = {"version": REPORT_VERSION, "config": {
         "data": str(data), "scenes": [p.name for p in scene_paths], "methods": list(methods), "poses": poses,
         "minutes": minutes, "iterations": iterations, "models": str(models) if models else None, "device": device,
-        "precision": precision,
+        "precision": precision, "refine": refine,
         "sfm_mapper": sfm_mapper if poses == "sfm" else None, "sift_map": {}},
         "scenes": {}, "average": {}, "environment": env, "notes": [], "plots": [], "timings_s": timings}
     parallel_used = False
@@ -278,13 +280,14 @@ def run_benchmark(data: str | Path | None = None, out: str | Path = "runs/benchm
             for method in methods:
                 if method == "sceneloc" and not trains:
                     run = run_sceneloc(scene, train_source, reuse_path, True, minutes, iterations, device, progress,
-                                       precision=precision)
+                                       precision=precision, refine=refine)
                 elif method == "sceneloc":
                     (out / "models").mkdir(exist_ok=True)
                     run = run_sceneloc(scene, train_source, out / "models" / f"{scene.name}.pt", False, minutes,
                                        iterations, device, progress, extra_build_s=sfm_s,
                                        threads=side.main_threads if side else None,
-                                       before_queries=side.wait if side else None, precision=precision)
+                                       before_queries=side.wait if side else None, precision=precision,
+                                       refine=refine)
                     if side:
                         run.notes.append(f"trained with {side.main_threads} thread(s) while the sift map was built "
                                          "on the remaining core")
@@ -356,10 +359,12 @@ def add_parser(sub) -> None:
     order.add_argument("--parallel", dest="parallel", action="store_true", default=argparse.SUPPRESS,
                        help="build the sift map on one core while sceneloc trains on the others (the default "
                             f"with {PARALLEL_MIN_CORES} or more cores)")
-    from .localize import PRECISIONS
+    from .localize import PRECISIONS, REFINEMENTS
 
     p.add_argument("--precision", choices=PRECISIONS, default="auto",
                    help="sceneloc's query encoder (as `sceneloc localize --precision`)")
+    p.add_argument("--refine", choices=REFINEMENTS, default="auto",
+                   help="sceneloc's last step (as `sceneloc localize --refine`)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=run)
 
@@ -373,6 +378,6 @@ def run(args) -> int:
                            minutes=args.minutes, iterations=args.iterations, poses=args.poses, models=args.models,
                            device=args.device, sfm_mapper=args.sfm_mapper, synthetic=args.synthetic, frames=args.frames, width=args.width,
                            height=args.height, seed=args.seed, progress=not args.quiet, parallel=getattr(args, "parallel", None),
-                           precision=args.precision)
+                           precision=args.precision, refine=args.refine)
     print(Path(args.out, "report.md").read_text())
     return 0

@@ -47,7 +47,8 @@ def _localize_all(scene: Scene, run: MethodRun, localize_fn, progress: bool) -> 
 
 def run_sceneloc(scene: Scene, train_source: Path, model_path: Path, reuse: bool, minutes: float | None,
                  iterations: int | None, device: str, progress: bool, extra_build_s: float = 0.0,
-                 threads: int | None = None, before_queries=None, precision: str = "auto") -> MethodRun:
+                 threads: int | None = None, before_queries=None, precision: str = "auto",
+                 refine: str = "auto") -> MethodRun:
     """Train (or reuse) a model, then localize every test frame. ``before_queries()`` runs between the two."""
     from .localize import Localizer
 
@@ -71,8 +72,10 @@ def run_sceneloc(scene: Scene, train_source: Path, model_path: Path, reuse: bool
     run.map_bytes = model_path.stat().st_size
     if before_queries is not None:
         before_queries()
-    localizer = Localizer(model_path, device=device, precision=precision)
+    localizer = Localizer(model_path, device=device, precision=precision, refine=refine)
     run.notes.append(f"queries with the encoder in {localizer.precision}")
+    run.notes.append("poses refined with ORB matches against the model's keyframes" if localizer.refine == "keyframes"
+                     else "poses from the network alone (no keyframe refinement)")
 
     def fn(image):
         r = localizer.localize(image, K=scene.K)

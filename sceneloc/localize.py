@@ -33,6 +33,7 @@ MAX_CENTER_DISTANCE_SCALES = 10.0  # a camera this many scene radii from the sce
 DEFAULT_MIN_INLIER_RATIO = 0.05
 MIN_SPREAD_SCALES = 0.01  # inlier points spanning less than 1% of the scene radius cannot fix a pose
 PRECISIONS = ("auto", "int8", "fp32")  # of the encoder at query time (Localizer)
+REFINEMENTS = ("auto", "keyframes", "none")  # the last step of a query (Localizer)
 
 
 def threshold_for_width(threshold_px_640: float, width: int) -> float:
@@ -63,6 +64,10 @@ class LocalizationResult:
     time_ms: float = 0.0  # everything for this image, reading the file included
     time_ms_network: float = 0.0  # resize + network
     time_ms_ransac: float = 0.0  # RANSAC + refinement
+    refinement: str = ""  # "keyframes" when the pose comes from ORB matches with keyframes, else "" (network only)
+    keyframe_inliers: int = 0
+    keyframe_mode: str = ""  # "prior" (keyframes near the network's pose) or "retrieval" (most similar ones)
+    time_ms_keyframes: float = 0.0
     bad_input: bool = False  # failed because of the input (unreadable file, unusable intrinsics)
 
     @property
@@ -96,7 +101,9 @@ class LocalizationResult:
                  "fx": float(self.K[0, 0]), "fy": float(self.K[1, 1]), "cx": float(self.K[0, 2]),
                  "cy": float(self.K[1, 2]), "source": self.intrinsics_source},
              "time_ms": round(self.time_ms, 3), "time_ms_network": round(self.time_ms_network, 3),
-             "time_ms_ransac": round(self.time_ms_ransac, 3)}
+             "time_ms_ransac": round(self.time_ms_ransac, 3),
+             "refinement": self.refinement or None, "keyframe_mode": self.keyframe_mode or None,
+             "keyframe_inliers": self.keyframe_inliers, "time_ms_keyframes": round(self.time_ms_keyframes, 3)}
         return d
 
 
@@ -110,13 +117,15 @@ class Localizer:
     ``threshold_px`` is the RANSAC inlier threshold at 640-pixel image width (scaled to each image).
     ``precision`` "auto" runs the encoder in int8 on a CPU when the model file has its calibration
     (:mod:`sceneloc.int8`), else in fp32; "int8" requires it; "fp32" never uses it. The chosen one is
-    ``self.precision``.
+    ``self.precision``. ``refine`` "auto" refines each pose with ORB matches against the model's keyframes
+    (:mod:`sceneloc.keyframes`) where it has them; "keyframes" requires them; "none" keeps the network's pose.
+    The chosen one is ``self.refine``.
     """
 
     def __init__(self, model_path: str | Path, device: str = "auto", threshold_px: float = DEFAULT_THRESHOLD_PX,
                  iterations: int | None = None, min_inliers: int | None = None,
                  min_inlier_ratio: float = DEFAULT_MIN_INLIER_RATIO, camera: CameraOption | None = None,
-                 precision: str = "auto"):
+                 precision: str = "auto", refine: str = "auto"):
         from .model import load_model, pick_device
         from . import pnp
 
@@ -124,6 +133,8 @@ class Localizer:
         self.model_path = Path(model_path)
         self.model = load_model(model_path, self.device)
         self.precision = _pick_precision(precision, self.model, self.device, self.model_path)
+        self.refine = _pick_refinement(refine, self.model, self.model_path)
+        self._orb = None
         self.threshold_px = float(threshold_px)
         self.iterations = iterations or pnp.DEFAULT_ITERATIONS
         self.min_inliers = pnp.DEFAULT_MIN_INLIERS if min_inliers is None else min_inliers
@@ -183,16 +194,18 @@ class Localizer:
         return self._solve(rgb, K, source, name, t0)
 
     def _solve(self, rgb: np.ndarray, K: np.ndarray, source: str, name: str, t0: float) -> LocalizationResult:
-        from .model import predict_coords
-        from .pnp import solve_pose
+        from .model import predict_query
+        from .pnp import ROBUST_SCALE, refine_robust, solve_pose
 
         h, w = rgb.shape[:2]
+        use_kf = self.refine == "keyframes"
         t1 = time.perf_counter()
-        xyz, uv = predict_coords(self.model, rgb, K, int8=self.precision == "int8")
+        xyz, uv, gem_c = predict_query(self.model, rgb, K, int8=self.precision == "int8", descriptor=use_kf)
         t2 = time.perf_counter()
         thr = threshold_for_width(self.threshold_px, w)
+        # with keyframes the network's pose is only their prior: its robust polish (7 ms) waits until they fail
         r = solve_pose(uv, xyz, K, threshold_px=thr, iterations=self.iterations, min_inliers=self.min_inliers,
-                       min_inlier_ratio=self.min_inlier_ratio)
+                       min_inlier_ratio=self.min_inlier_ratio, robust_scale=0.0 if use_kf else ROBUST_SCALE)
         t3 = time.perf_counter()
         res = LocalizationResult(name, "ok" if r.ok else "failed", r.reason, r.cam_from_world, w, h, K, source,
                                  r.num_inliers, r.num_points, r.median_reprojection_error_px, thr,
@@ -201,9 +214,36 @@ class Localizer:
             res.reason = self._implausible(r, xyz)
             if res.reason:
                 res.status, res.cam_from_world = "failed", None
+        if use_kf and not self._refine_with_keyframes(res, rgb, gem_c) and res.ok:
+            t4 = time.perf_counter()
+            valid = np.isfinite(uv).all(1) & np.isfinite(xyz).all(1)
+            res.cam_from_world, _, _ = refine_robust(res.cam_from_world, uv[valid], xyz[valid], r.inlier_mask[valid],
+                                                     K, thr)
+            res.time_ms_ransac += 1000 * (time.perf_counter() - t4)
         res.time_ms = 1000 * (time.perf_counter() - t0)
         return res
 
+    def _refine_with_keyframes(self, res: LocalizationResult, rgb: np.ndarray, gem_c: np.ndarray) -> bool:
+        """Replace the network's pose by one from ORB matches with keyframes, or find one where it failed;
+        False where the keyframes gave no pose."""
+        import cv2
+
+        from .keyframes import orb, refine_pose
+
+        t = time.perf_counter()
+        if self._orb is None:
+            self._orb = orb()  # 600 corners instead of 1000: 8 ms less, median 0.089 cm instead of 0.067
+        kr = refine_pose(self.model.keyframes, cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY), res.K,
+                         res.cam_from_world if res.ok else None, gem_c, detector=self._orb)
+        if kr.ok:
+            dist = float(np.linalg.norm(camera_center(kr.cam_from_world) - self._center))
+            if dist > MAX_CENTER_DISTANCE_SCALES * self._scale:
+                kr.ok = False
+        if kr.ok:
+            res.status, res.reason, res.cam_from_world = "ok", "", kr.cam_from_world
+            res.refinement, res.keyframe_mode, res.keyframe_inliers = "keyframes", kr.mode, kr.inliers
+        res.time_ms_keyframes = 1000 * (time.perf_counter() - t)
+        return kr.ok
 
     def _implausible(self, r, xyz: np.ndarray) -> str:
         """Why a RANSAC pose cannot be trusted given the scene's size, or "" when it can."""
@@ -242,6 +282,16 @@ def _pick_precision(precision: str, model, device, path: Path) -> str:
     return "int8"
 
 
+def _pick_refinement(refine: str, model, path: Path) -> str:
+    """"keyframes" or "none" for a Localizer (see its docstring); InputError when keyframes cannot be had."""
+    if refine not in REFINEMENTS:
+        raise InputError(f"refine {refine!r}: must be one of {', '.join(REFINEMENTS)}")
+    if refine == "keyframes" and model.keyframes is None:
+        raise InputError(f"{path}: --refine keyframes: the model file has no keyframes (trained without depth maps, "
+                         f"with --keyframes 0, or by an older sceneloc); use --refine none")
+    return "keyframes" if refine != "none" and model.keyframes is not None else "none"
+
+
 def _check_array(image: np.ndarray) -> np.ndarray:
     if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8 or min(image.shape[:2]) < 8:
         raise InputError(f"image array must be RGB uint8 (h, w, 3) of at least 8x8 pixels, "
@@ -266,9 +316,10 @@ def txt_lines(results: list[LocalizationResult]) -> list[str]:
     return lines
 
 
-def to_json(results: list[LocalizationResult], model_path: str, threshold_px: float, precision: str | None = None) -> dict:
+def to_json(results: list[LocalizationResult], model_path: str, threshold_px: float, precision: str | None = None,
+            refine: str | None = None) -> dict:
     return {"format": OUTPUT_FORMAT, "version": OUTPUT_VERSION, "model": str(model_path),
-            "threshold_px_at_640": threshold_px, "precision": precision, "localized": sum(r.ok for r in results), "images": len(results),
+            "threshold_px_at_640": threshold_px, "precision": precision, "refine": refine, "localized": sum(r.ok for r in results), "images": len(results),
             "results": [r.to_dict() for r in results]}
 
 
@@ -314,6 +365,9 @@ def add_parser(sub) -> None:
     p.add_argument("--precision", choices=PRECISIONS, default="auto",
                    help="the encoder's arithmetic: auto = int8 on a CPU when the model has its calibration "
                         "(faster, within about a frame in 300 of fp32's accuracy), else fp32")
+    p.add_argument("--refine", choices=REFINEMENTS, default="auto",
+                   help="auto = refine each pose with ORB matches against the model's keyframes where it has them "
+                        "(more precise, and finds poses the network missed), none = the network's pose only")
     add_device_argument(p)
     p.set_defaults(func=run)
 
@@ -338,7 +392,8 @@ def run(args) -> int:
     if not 0 <= args.min_inlier_ratio < 1:
         raise InputError(f"--min-inlier-ratio {args.min_inlier_ratio:g}: must be in [0, 1)")
     loc = Localizer(args.model, device=args.device, threshold_px=args.threshold, iterations=args.iterations,
-                    min_inlier_ratio=args.min_inlier_ratio, camera=camera, precision=args.precision)
+                    min_inlier_ratio=args.min_inlier_ratio, camera=camera, precision=args.precision,
+                    refine=args.refine)
     results = []
     show = len(queries) > 1 and sys.stderr.isatty()
     for q in tqdm(queries, desc="localize", unit="img", disable=not show):
@@ -351,12 +406,12 @@ def run(args) -> int:
         print(f"sceneloc: warning: {r.reason}", file=sys.stderr)
     n_ok = sum(r.ok for r in results)
     if args.out:
-        text = json.dumps(to_json(results, args.model, args.threshold, loc.precision), indent=1) + "\n" if fmt == "json" else \
+        text = json.dumps(to_json(results, args.model, args.threshold, loc.precision, loc.refine), indent=1) + "\n" if fmt == "json" else \
             "".join(line + "\n" for line in txt_lines(results))
         write_text_atomic(args.out, text)
         print(f"localized {n_ok}/{len(results)} images -> {args.out}")
     elif args.format == "json":
-        print(json.dumps(to_json(results, args.model, args.threshold, loc.precision), indent=1))
+        print(json.dumps(to_json(results, args.model, args.threshold, loc.precision, loc.refine), indent=1))
     elif args.format == "txt":
         print("\n".join(txt_lines(results)))
     else:

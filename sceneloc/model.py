@@ -177,6 +177,7 @@ class ModelFile:
 
     net: SceneCoordNet
     meta: dict = field(default_factory=dict)
+    keyframes: object = None  # sceneloc.keyframes.Keyframes, where training had depth maps
     _inference_net: SceneCoordNet | None = field(default=None, repr=False)
     _int8_encoder: nn.Module | None = field(default=None, repr=False)
 
@@ -230,13 +231,18 @@ def encoder_arch(encoder_meta: dict) -> dict:
     return {k: arch[k] for k in ENCODER_ARCH_KEYS}
 
 
-def save_model(path: str | Path, net: SceneCoordNet, meta: dict, fp16: bool = True) -> int:
-    """Write the model atomically (temporary file, then rename). Returns the file size in bytes."""
+def save_model(path: str | Path, net: SceneCoordNet, meta: dict, fp16: bool = True, keyframes=None) -> int:
+    """Write the model atomically (temporary file, then rename). Returns the file size in bytes.
+
+    ``keyframes`` (:class:`sceneloc.keyframes.Keyframes`) go into the file too, for precise queries."""
     path = Path(path)
     head_only = meta.get("arch", {}).get("encoder") == "pretrained"  # the package ships the encoder
     state = {k: (v.half() if fp16 and v.is_floating_point() and k not in ("center", "scale") else v).cpu()
              for k, v in net.state_dict().items() if not (head_only and k.startswith("encoder."))}
-    write_payload(path, {"format": FORMAT, "version": FORMAT_VERSION, "meta": _plain(meta), "state_dict": state})
+    payload = {"format": FORMAT, "version": FORMAT_VERSION, "meta": _plain(meta), "state_dict": state}
+    if keyframes is not None:
+        payload["keyframes"] = keyframes.to_payload()
+    write_payload(path, payload)
     return path.stat().st_size
 
 
@@ -302,10 +308,15 @@ def load_model(path: str | Path, device: str | torch.device = "cpu") -> ModelFil
                                  f"this sceneloc ships encoder {digest} (retrain, or install the sceneloc that made it)")
             state.update({f"encoder.{k}": v for k, v in encoder.state_dict().items()})
         net.load_state_dict(state)
-    except (KeyError, RuntimeError, TypeError) as e:
+        keyframes = None
+        if payload.get("keyframes") is not None:
+            from .keyframes import Keyframes
+
+            keyframes = Keyframes.from_payload(payload["keyframes"])
+    except (KeyError, RuntimeError, TypeError, ValueError, AttributeError) as e:
         raise InputError(f"{path}: sceneloc model file is damaged or incomplete ({str(e).splitlines()[0][:160]})") from None
     net.eval().to(device).to(memory_format=torch.channels_last)
-    return ModelFile(net=net, meta=meta)
+    return ModelFile(net=net, meta=meta, keyframes=keyframes)
 
 
 def describe_model(path: str | Path) -> dict:
@@ -314,6 +325,18 @@ def describe_model(path: str | Path) -> dict:
     n_params = sum(v.numel() for v in payload["state_dict"].values())
     return {"model": str(path), "format_version": payload["version"], "bytes": Path(path).stat().st_size,
             "parameters": n_params, **meta}
+
+
+def resize_for_network(rgb_hw3: np.ndarray, K: np.ndarray, net_K: np.ndarray) -> np.ndarray:
+    """The image resized so that its focal length matches the network's (the scale it learned), to a size the
+    output stride divides."""
+    import cv2
+
+    h, w = rgb_hw3.shape[:2]
+    s = float(np.sqrt(net_K[0, 0] * net_K[1, 1] / (K[0, 0] * K[1, 1])))
+    nw = max(OUTPUT_STRIDE, int(round(w * s / OUTPUT_STRIDE)) * OUTPUT_STRIDE)
+    nh = max(OUTPUT_STRIDE, int(round(h * s / OUTPUT_STRIDE)) * OUTPUT_STRIDE)
+    return cv2.resize(rgb_hw3, (nw, nh), interpolation=cv2.INTER_AREA) if (nw, nh) != (w, h) else rgb_hw3
 
 
 @torch.no_grad()
@@ -326,21 +349,33 @@ def predict_coords(model: ModelFile, rgb_hw3: np.ndarray, K: np.ndarray,
     ``int8`` runs the encoder in int8 (CPU; :attr:`ModelFile.int8_encoder`), the head in fp32.
     Returns (xyz_n3 in world metres, uv_n2 in pixels of the given image) for all output cells.
     """
-    import cv2
+    xyz, uv, _ = predict_query(model, rgb_hw3, K, int8=int8, descriptor=False)
+    return xyz, uv
 
+
+@torch.no_grad()
+def predict_query(model: ModelFile, rgb_hw3: np.ndarray, K: np.ndarray, int8: bool = False,
+                  descriptor: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """:func:`predict_coords` plus the image's global descriptor (GeM of the encoder's features, for
+    keyframe retrieval; None with ``descriptor=False``)."""
     h, w = rgb_hw3.shape[:2]
-    s = float(np.sqrt(model.K[0, 0] * model.K[1, 1] / (K[0, 0] * K[1, 1])))
-    nw = max(OUTPUT_STRIDE, int(round(w * s / OUTPUT_STRIDE)) * OUTPUT_STRIDE)
-    nh = max(OUTPUT_STRIDE, int(round(h * s / OUTPUT_STRIDE)) * OUTPUT_STRIDE)
-    img = cv2.resize(rgb_hw3, (nw, nh), interpolation=cv2.INTER_AREA) if (nw, nh) != (w, h) else rgb_hw3
+    img = resize_for_network(rgb_hw3, K, model.K)
+    nh, nw = img.shape[:2]
     net = model.inference_net
     device = next(net.parameters()).device
     x = to_network_input(img).to(device).contiguous(memory_format=torch.channels_last)
     if int8:
-        out = net.head_forward(model.int8_encoder(x.cpu()))
+        feats = model.int8_encoder(x.cpu())
+        out = net.head_forward(feats)
     else:
         with autocast(device):
-            out = net(x)
+            feats = net.encoder(x)
+            out = net.head_forward(feats)
     coords = out[0].permute(1, 2, 0).reshape(-1, 3).float().cpu().numpy().astype(np.float64)
     uv = output_pixel_centers(nh, nw).reshape(-1, 2) * [w / nw, h / nh]
-    return coords, uv
+    gem_c = None
+    if descriptor:
+        from .keyframes import gem
+
+        gem_c = gem(feats)
+    return coords, uv, gem_c

@@ -149,11 +149,8 @@ def solve_pose(uv_n2: np.ndarray, xyz_n3: np.ndarray, K: np.ndarray, threshold_p
             if not changed or inliers.sum() < 4:
                 break
         if robust_scale > 0 and inliers.sum() >= 4:
-            robust = _robust_refine(cam_from_world, uv, xyz, inliers, K, robust_scale * threshold_px)
-            if robust is not None:
-                err_new = reprojection_errors(uv, xyz, K, robust)
-                if (err_new < threshold_px).sum() >= 0.9 * inliers.sum():  # same guard as above
-                    cam_from_world, err, inliers = robust, err_new, err_new < threshold_px
+            cam_from_world, err, inliers = refine_robust(cam_from_world, uv, xyz, inliers, K, threshold_px,
+                                                         robust_scale, err)
     t_refine = 1000 * (time.perf_counter() - t1)
     errors = np.full(n, np.inf)
     errors[idx] = err
@@ -180,6 +177,22 @@ def solve_pose(uv_n2: np.ndarray, xyz_n3: np.ndarray, K: np.ndarray, threshold_p
         result.reason = (f"degenerate inliers: the {result.num_inliers} inlier points span only {100 * spread:.1f} cm "
                          f"at {depth:.2f} m")
     return result
+
+
+def refine_robust(cam_from_world: np.ndarray, uv_n2: np.ndarray, xyz_n3: np.ndarray, inliers_n: np.ndarray,
+                  K: np.ndarray, threshold_px: float, robust_scale: float = ROBUST_SCALE,
+                  errors_n: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`solve_pose`'s last step: pycolmap's refinement with a Cauchy loss of ``robust_scale * threshold_px``
+    on the inliers. Returns (cam_from_world, reprojection errors, inliers under it); the pose given when the
+    refinement fails or loses more than a tenth of the inliers."""
+    if errors_n is None:
+        errors_n = reprojection_errors(uv_n2, xyz_n3, K, cam_from_world)
+    robust = _robust_refine(cam_from_world, uv_n2, xyz_n3, inliers_n, K, robust_scale * threshold_px)
+    if robust is not None:
+        err_new = reprojection_errors(uv_n2, xyz_n3, K, robust)
+        if (err_new < threshold_px).sum() >= 0.9 * inliers_n.sum():  # same guard as the LM rounds'
+            return robust, err_new, err_new < threshold_px
+    return cam_from_world, errors_n, inliers_n
 
 
 def _usac_no_local_optimisation(xyz: np.ndarray, uv: np.ndarray, K: np.ndarray, threshold_px: float,

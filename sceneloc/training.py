@@ -25,6 +25,7 @@ from . import __version__
 from .atomic import atomic_path
 from .errors import InputError
 from .encoders import ENCODERS, FROM_PRETRAINED, FROZEN, fit_batchnorm, pretrained_encoder
+from .keyframes import MAX_KEYFRAMES
 from .losses import angle_error_px, angle_error_world_px, coord_error_px, robust, tau_schedule, world_rays
 from .model import (OUTPUT_STRIDE, SceneCoordNet, arch_kwargs, autocast, cpu_has_fast_bf16, encoder_arch, fuse_conv_bn,
                     normalise_gray, pick_device, save_model)
@@ -71,6 +72,9 @@ class TrainConfig:
     # at most this share of a head phase's time budget goes to building its buffer (views in random order):
     # without fast bf16 a full buffer costs ~100 s on one CPU thread, more than a short warm-up's budget
     buffer_max_share: float = 0.5
+    # training views kept as keyframes (ORB features lifted with their depth maps, sceneloc/keyframes.py) for
+    # precise queries; 0: none. Scenes without depth maps get none
+    keyframes: int = MAX_KEYFRAMES
     tilt_deg: float = 0.0  # perspective augmentation (end to end and the buffer's augmented passes), degrees
     checkpoint_minutes: float = 2.0
     threads: int | None = None  # torch CPU threads (default: torch's; 1 is far faster on a busy machine)
@@ -302,6 +306,7 @@ def _train(scene, model_path, minutes, iterations, supervision, device, resume, 
     state.setdefault("phase_steps", [0] * len(kinds))  # checkpoints from before phase_steps lack it
     W, H = ts.images[0].shape[1], ts.images[0].shape[0]
     ctx = phase_context(ts, cfg, dev)
+    ctx["scene"] = scene
     recent: dict = {"loss": [], "inl": []}
     for phase in range(len(kinds)):
         if phase < state["phase"] or shares[phase] == 0:
@@ -325,7 +330,18 @@ def _train(scene, model_path, minutes, iterations, supervision, device, resume, 
                          "inlier_fraction_10px": float(np.mean(recent["inl"])), "device": str(dev), "seed": cfg.seed}}
     if state.get("int8"):  # activation ranges for int8 queries on a CPU (sceneloc/int8.py)
         meta["int8"] = state["int8"]
-    nbytes = save_model(model_path, net.eval(), meta)
+    if "keyframes" not in ctx and cfg.keyframes:  # no head phase ran last (head_fraction 0)
+        from .keyframes import build_keyframes
+
+        t_kf = time.monotonic()
+        ctx["keyframes"] = build_keyframes(scene, fuse_conv_bn(net.encoder).eval(), ts.reference_K(), cfg.keyframes,
+                                           progress)
+        ctx["keyframe_seconds"] = round(time.monotonic() - t_kf, 1)
+    keyframes = ctx.get("keyframes")
+    if keyframes is not None:
+        meta["keyframes"] = {"count": len(keyframes), "points": int(keyframes.offsets[-1]),
+                             "seconds": ctx["keyframe_seconds"]}
+    nbytes = save_model(model_path, net.eval(), meta, keyframes=keyframes)
     ckpt.unlink(missing_ok=True)
     return TrainResult(model_path=model_path, iterations=state["step"], seconds=state["elapsed"],
                        final_loss=float(np.mean(recent["loss"])), inlier_fraction=float(np.mean(recent["inl"])),
@@ -336,6 +352,7 @@ def _run_phase(kind: str, phase: int, net: SceneCoordNet, ctx: dict, state: dict
                recent: dict, progress: bool) -> None:
     """One phase: ``kind`` "e2e" = end to end on crops, "head" = head only on the feature buffer."""
     from .buffer import build_buffer, head_flat
+    from .keyframes import build_keyframes
 
     cfg, ts, dev, px = ctx["cfg"], ctx["ts"], ctx["dev"], ctx["px"]
     rng = np.random.default_rng(cfg.seed + 7919 * phase + state["phase_step"])
@@ -347,8 +364,14 @@ def _run_phase(kind: str, phase: int, net: SceneCoordNet, ctx: dict, state: dict
         buf = build_buffer(net.encoder, ts, dev, passes=cfg.buffer_passes, seed=cfg.seed, progress=progress,
                            tilt_deg=cfg.tilt_deg,
                            max_seconds=cfg.buffer_max_share * budget_s if budget_s else None)
-        if phase == len(state["phases"]) - 1 and "int8" not in state:  # the encoder is final from here on
-            state["int8"] = _int8_record(net.encoder, ts)
+        if phase == len(state["phases"]) - 1:  # the encoder is final from here on
+            if "int8" not in state:
+                state["int8"] = _int8_record(net.encoder, ts)
+            if "keyframes" not in ctx:  # not checkpointed: a resumed run builds them again
+                t_kf = time.monotonic()
+                ctx["keyframes"] = build_keyframes(ctx["scene"], fuse_conv_bn(net.encoder).eval(), ts.reference_K(),
+                                                   cfg.keyframes, progress) if cfg.keyframes else None
+                ctx["keyframe_seconds"] = round(time.monotonic() - t_kf, 1)
         if state["phase_step"] == 0:  # building the buffer (and calibrating) is part of the budget
             state["elapsed"] += time.monotonic() - t0
             state["phase_elapsed"] += time.monotonic() - t0
@@ -462,6 +485,9 @@ def add_parser(sub) -> None:
     p.add_argument("--head-warmup", type=float, default=0.1,
                    help="with --encoder finetune and depth or SfM targets: share of the budget for training the "
                         "head alone on the pretrained features before training end to end")
+    p.add_argument("--keyframes", type=int, default=MAX_KEYFRAMES,
+                   help="training views kept as keyframes for precise queries (ORB features lifted with the depth "
+                        "maps; scenes without depth get none); 0: none")
     p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
     p.add_argument("--threads", type=int, default=None,
                    help="torch CPU threads (default: all cores; on a machine busy with other work 1 is much faster)")
@@ -475,7 +501,7 @@ def run(args) -> int:
     r = train(args.scene, args.model, minutes=minutes, iterations=args.iterations, supervision=args.supervision,
               device=args.device, resume=args.resume, seed=args.seed, batch=args.batch, crop=args.crop, scale=args.scale,
               head_fraction=args.head_fraction, head_warmup=args.head_warmup, threads=args.threads,
-              encoder=args.encoder)
+              encoder=args.encoder, keyframes=args.keyframes)
     print(f"wrote {r.model_path} ({r.bytes / 1e6:.1f} MB): {r.iterations} iterations in {r.seconds:.0f} s, "
           f"supervision {r.supervision}, {r.inlier_fraction:.0%} of cells within 10 px at the end")
     return 0

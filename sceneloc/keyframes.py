@@ -1,0 +1,228 @@
+"""Keyframe refinement: from the network's pose to a precise one, with ORB features of training views.
+
+The regressor predicts one point per 8x8-pixel cell, about a centimetre off, and that caps a query's pose at
+a centimetre or two. A training view with a depth map pins points far more precisely. So training keeps
+up to ``MAX_KEYFRAMES`` evenly spaced training views as keyframes: their ORB features (OpenCV), lifted to
+world points with the view's depth, and a global descriptor (GeM of the final encoder's features). A query
+matches its own ORB features to the keyframes nearest its network pose (or, when the network found no pose,
+to those most like it by descriptor) and solves PnP again on those matches (:func:`refine_pose`).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+import torch
+
+MAX_KEYFRAMES = 150
+ORB_FEATURES = 1000  # per keyframe and per query
+ORB_FAST_THRESHOLD = 10  # OpenCV's default (20) finds too few corners on smooth walls
+# one scale: keyframes are picked near the query, so scales match, and the finest corners pin poses best.
+# tools/bench_keyframes.py on a 10-minute model, default room, 300 test frames (2 keyframes, no Cauchy step):
+# 8 levels 98.7% within 5cm/5deg, median 0.168 cm; 4 levels 99.3%, 0.125 cm; 2 levels 99.7%, 0.114 cm;
+# 1 level 100%, 0.103 cm
+ORB_LEVELS = 1
+RATIO = 0.8  # Lowe's ratio test on Hamming distances
+PRIOR_KEYFRAMES = 3  # keyframes matched when the network gave a pose
+RETRIEVAL_KEYFRAMES = 3  # keyframes matched when it did not
+GATE_PX = 40.0  # at 640 px width: a match must reproject this close under the network's pose
+THRESHOLD_PX = 3.0  # RANSAC threshold at 640 px width (ORB corners are within a pixel or two)
+MIN_INLIERS = 30
+# without the network's pose nothing gates the matches: on a barely trained test model, 32 inliers gave a pose
+# 0.9 m off where 238-511 gave poses within 2 cm
+RETRIEVAL_MIN_INLIERS = 60
+DEPTH_EDGE = 0.05  # a corner whose 5x5 neighbourhood spans more depth than this share of its own is on an edge
+GEM_P = 3.0
+
+
+@dataclass
+class Keyframes:
+    """Keyframes of one scene: poses, ORB descriptors and their world points (CSR by keyframe), descriptors."""
+
+    names: list[str]
+    world_from_cam: np.ndarray  # (N, 4, 4)
+    offsets: np.ndarray  # (N + 1,) keyframe i's features are rows offsets[i]:offsets[i + 1]
+    descriptors: np.ndarray  # (M, 32) uint8 ORB
+    xyz: np.ndarray  # (M, 3) float32 world points, metres
+    gem: np.ndarray  # (N, C) float32, unit length
+    _axes: np.ndarray | None = field(default=None, repr=False)
+
+    def __len__(self) -> int:
+        return len(self.names)
+
+    def features(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        a, b = self.offsets[i], self.offsets[i + 1]
+        return self.descriptors[a:b], self.xyz[a:b]
+
+    def nearest(self, cam_from_world: np.ndarray, k: int) -> np.ndarray:
+        """The k keyframes closest to a camera by distance (m) plus viewing-direction angle / 30 degrees."""
+        world_from_cam = np.linalg.inv(cam_from_world)
+        dist = np.linalg.norm(self.world_from_cam[:, :3, 3] - world_from_cam[:3, 3], axis=1)
+        cos = np.clip(self.world_from_cam[:, :3, 2] @ world_from_cam[:3, 2], -1, 1)
+        return np.argsort(dist + np.degrees(np.arccos(cos)) / 30.0)[:k]
+
+    def most_similar(self, gem_c: np.ndarray, k: int) -> np.ndarray:
+        return np.argsort(-(self.gem @ gem_c))[:k]
+
+    def to_payload(self) -> dict:
+        """Tensors and plain values only (model files load with ``weights_only=True``)."""
+        return {"names": list(self.names), "world_from_cam": torch.from_numpy(self.world_from_cam.astype(np.float64)),
+                "offsets": torch.from_numpy(self.offsets.astype(np.int64)),
+                "descriptors": torch.from_numpy(np.ascontiguousarray(self.descriptors, np.uint8)),
+                "xyz": torch.from_numpy(self.xyz.astype(np.float32)), "gem": torch.from_numpy(self.gem.astype(np.float16))}
+
+    @classmethod
+    def from_payload(cls, d: dict) -> "Keyframes":
+        kf = cls(list(d["names"]), d["world_from_cam"].numpy(), d["offsets"].numpy(), d["descriptors"].numpy(),
+                 d["xyz"].numpy(), d["gem"].float().numpy())
+        n = len(kf.names)
+        if not (kf.world_from_cam.shape == (n, 4, 4) and kf.offsets.shape == (n + 1,) and kf.gem.shape[0] == n
+                and kf.descriptors.shape == (int(kf.offsets[-1]), 32) and kf.xyz.shape == (int(kf.offsets[-1]), 3)):
+            raise ValueError("keyframe arrays do not fit together")
+        return kf
+
+
+def orb(features: int = ORB_FEATURES):
+    return cv2.ORB_create(nfeatures=features, fastThreshold=ORB_FAST_THRESHOLD, nlevels=ORB_LEVELS)
+
+
+def detect(gray_hw: np.ndarray, detector=None) -> tuple[np.ndarray, np.ndarray]:
+    """ORB corners as (uv_n2 in COLMAP's pixel convention, descriptors (n, 32) uint8)."""
+    kp, des = (detector or orb()).detectAndCompute(gray_hw, None)
+    if des is None or not kp:
+        return np.zeros((0, 2)), np.zeros((0, 32), np.uint8)
+    return np.array([k.pt for k in kp], np.float64) + 0.5, des  # OpenCV puts the first pixel's centre at 0
+
+
+def lift(uv_n2: np.ndarray, depth_hw: np.ndarray, K: np.ndarray, world_from_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """World points (n, 3) of pixels from a depth map, and which are usable (valid depth, not on an edge)."""
+    h, w = depth_hw.shape
+    ui = np.clip(np.floor(uv_n2[:, 0]).astype(int), 0, w - 1)
+    vi = np.clip(np.floor(uv_n2[:, 1]).astype(int), 0, h - 1)
+    z = depth_hw[vi, ui].astype(np.float64)
+    box = np.ones((5, 5), np.uint8)
+    span = cv2.dilate(depth_hw, box) - cv2.erode(depth_hw, box)  # a zero (invalid) neighbour makes a wide span
+    ok = (z > 0) & (span[vi, ui] < DEPTH_EDGE * z)
+    rays = np.c_[(uv_n2 - K[:2, 2]) / [K[0, 0], K[1, 1]], np.ones(len(uv_n2))]
+    xyz = (rays * z[:, None]) @ world_from_cam[:3, :3].T + world_from_cam[:3, 3]
+    return xyz, ok
+
+
+def gem(features_bchw: torch.Tensor, p: float = GEM_P) -> np.ndarray:
+    """Generalized-mean pooling of an encoder's (non-negative) features to one unit vector (C,)."""
+    g = features_bchw[0].float().clamp(min=1e-6).pow(p).mean((1, 2)).pow(1.0 / p)
+    return (g / g.norm().clamp(min=1e-12)).cpu().numpy()
+
+
+@dataclass
+class RefineResult:
+    ok: bool
+    reason: str = ""
+    cam_from_world: np.ndarray | None = None
+    inliers: int = 0
+    matches: int = 0
+    keyframes: list[int] = field(default_factory=list)
+    mode: str = ""  # "prior" (keyframes near the network's pose) or "retrieval" (by descriptor)
+
+
+def _matches(kf: Keyframes, ids, uv_n2: np.ndarray, des: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    matcher = cv2.BFMatcher(cv2.NORM_HAMMING)
+    q, p = [], []
+    for i in ids:
+        kdes, kxyz = kf.features(int(i))
+        if len(kdes) < 2:
+            continue
+        for m in matcher.knnMatch(des, kdes, k=2):
+            if len(m) == 2 and m[0].distance < RATIO * m[1].distance:
+                q.append(m[0].queryIdx)
+                p.append(kxyz[m[0].trainIdx])
+    return uv_n2[q].reshape(-1, 2), np.asarray(p, np.float64).reshape(-1, 3)
+
+
+def _solve(uv, xyz, K, width, iterations, min_inliers):
+    # EPnP RANSAC, LM, then pycolmap's Cauchy polish (as for the network's cells). Same model as above, 3
+    # keyframes near the pose: median 0.087 cm without the polish, 0.067 cm with it, for about 5 ms more
+    from .pnp import solve_pose
+
+    return solve_pose(uv, xyz, K, threshold_px=THRESHOLD_PX * width / 640.0, iterations=iterations,
+                      min_inliers=min_inliers, flags=cv2.SOLVEPNP_EPNP)
+
+
+def refine_pose(kf: Keyframes, gray_hw: np.ndarray, K: np.ndarray, prior_cam_from_world: np.ndarray | None = None,
+                gem_c: np.ndarray | None = None, detector=None, min_inliers: int = MIN_INLIERS) -> RefineResult:
+    """A query's cam_from_world from ORB matches with keyframes, or ``ok=False`` with the reason.
+
+    With ``prior_cam_from_world`` (the network's pose) the keyframes nearest it are matched and only matches
+    that reproject within ``GATE_PX`` under it count; failing that, or without a prior, the keyframes most
+    similar by the global descriptor ``gem_c`` are matched with no gate. ``gray_hw`` is the query at the size
+    ``K`` describes.
+    """
+    from .geometry import project
+
+    w = gray_hw.shape[1]
+    uv, des = detect(gray_hw, detector)
+    if len(uv) < min_inliers:
+        return RefineResult(False, f"keyframes: only {len(uv)} ORB corners in the query")
+    tried: set[int] = set()
+    reason = "keyframes: no prior pose and no descriptor"
+    if prior_cam_from_world is not None:
+        ids = kf.nearest(prior_cam_from_world, PRIOR_KEYFRAMES)
+        tried = set(ids.tolist())
+        quv, xyz = _matches(kf, ids, uv, des)
+        if len(quv):
+            proj, z = project(K, prior_cam_from_world, xyz)
+            gate = (z > 0) & (np.linalg.norm(proj - quv, axis=1) < GATE_PX * w / 640.0)
+            quv, xyz = quv[gate], xyz[gate]
+        r = _solve(quv, xyz, K, w, 200, min_inliers)
+        if r.ok:
+            return RefineResult(True, "", r.cam_from_world, r.num_inliers, len(quv), sorted(tried), "prior")
+        reason = f"keyframes near the network's pose: {r.reason}"
+    if gem_c is not None:
+        ids = [i for i in kf.most_similar(gem_c, RETRIEVAL_KEYFRAMES + len(tried)) if int(i) not in tried]
+        ids = ids[:RETRIEVAL_KEYFRAMES]
+        quv, xyz = _matches(kf, ids, uv, des)
+        r = _solve(quv, xyz, K, w, 2000, max(min_inliers, RETRIEVAL_MIN_INLIERS))
+        if r.ok:
+            return RefineResult(True, "", r.cam_from_world, r.num_inliers, len(quv), sorted(map(int, ids)), "retrieval")
+        reason = f"{reason}; keyframes by descriptor: {r.reason}" if tried else f"keyframes by descriptor: {r.reason}"
+    return RefineResult(False, reason)
+
+
+@torch.no_grad()
+def build_keyframes(scene_root, encoder: torch.nn.Module, net_K: np.ndarray, max_keyframes: int = MAX_KEYFRAMES,
+                    progress: bool = True) -> Keyframes | None:
+    """Keyframes of a 7-Scenes-format scene's training split, or None where it has no depth maps.
+
+    ``encoder`` (BatchNorm folded, eval mode) gives the global descriptors at the network's scale ``net_K``,
+    as :func:`sceneloc.model.predict_query` does for a query.
+    """
+    from tqdm import tqdm
+
+    from .data import is_scene_folder, load_scene
+    from .model import resize_for_network, to_network_input
+
+    if max_keyframes <= 0 or not is_scene_folder(scene_root):
+        return None
+    scene = load_scene(scene_root)
+    frames = scene.train
+    if not frames or any(f.depth_path is None for f in frames):
+        return None
+    idx = np.unique(np.linspace(0, len(frames) - 1, min(max_keyframes, len(frames))).round().astype(int))
+    device = next(encoder.parameters()).device
+    det = orb()
+    names, poses, offsets, descs, points, gems = [], [], [0], [], [], []
+    for i in tqdm(idx, desc="train: keyframes", unit="view", disable=not progress):
+        f = frames[i]
+        rgb = scene.load_color(f)
+        uv, des = detect(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY), det)
+        xyz, ok = lift(uv, scene.load_depth(f), scene.K, f.world_from_cam)
+        x = to_network_input(resize_for_network(rgb, scene.K, net_K)).to(device)
+        names.append(f.name)
+        poses.append(f.world_from_cam)
+        descs.append(des[ok])
+        points.append(xyz[ok].astype(np.float32))
+        offsets.append(offsets[-1] + int(ok.sum()))
+        gems.append(gem(encoder(x.contiguous(memory_format=torch.channels_last))))
+    return Keyframes(names, np.array(poses), np.array(offsets, np.int64), np.concatenate(descs).reshape(-1, 32),
+                     np.concatenate(points).reshape(-1, 3), np.array(gems, np.float32))
