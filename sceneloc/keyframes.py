@@ -29,9 +29,10 @@ RETRIEVAL_KEYFRAMES = 3  # keyframes matched when it did not
 GATE_PX = 40.0  # at 640 px width: a match must reproject this close under the network's pose
 THRESHOLD_PX = 3.0  # RANSAC threshold at 640 px width (ORB corners are within a pixel or two)
 MIN_INLIERS = 30
-# without the network's pose nothing gates the matches: on a barely trained test model, 32 inliers gave a pose
-# 0.9 m off where 238-511 gave poses within 2 cm
-RETRIEVAL_MIN_INLIERS = 60
+# without the network's pose nothing gates the matches, so a share of them must agree too. On a barely trained
+# test model a wrong pose had 32 inliers of 259 matches (12%); in the default room's hard test frames right ones
+# had 42-57 of 110-134 (33-45%), and elsewhere 65-511 (more than 40%)
+RETRIEVAL_MIN_SHARE = 0.25
 DEPTH_EDGE = 0.05  # a corner whose 5x5 neighbourhood spans more depth than this share of its own is on an edge
 GEM_P = 3.0
 
@@ -182,7 +183,9 @@ def refine_pose(kf: Keyframes, gray_hw: np.ndarray, K: np.ndarray, prior_cam_fro
         ids = [i for i in kf.most_similar(gem_c, RETRIEVAL_KEYFRAMES + len(tried)) if int(i) not in tried]
         ids = ids[:RETRIEVAL_KEYFRAMES]
         quv, xyz = _matches(kf, ids, uv, des)
-        r = _solve(quv, xyz, K, w, 2000, max(min_inliers, RETRIEVAL_MIN_INLIERS))
+        r = _solve(quv, xyz, K, w, 2000, min_inliers)
+        if r.ok and r.num_inliers < RETRIEVAL_MIN_SHARE * len(quv):
+            r.ok, r.reason = False, f"only {r.num_inliers} of {len(quv)} matches agree"
         if r.ok:
             return RefineResult(True, "", r.cam_from_world, r.num_inliers, len(quv), sorted(map(int, ids)), "retrieval")
         reason = f"{reason}; keyframes by descriptor: {r.reason}" if tried else f"keyframes by descriptor: {r.reason}"

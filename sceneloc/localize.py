@@ -324,12 +324,14 @@ def to_json(results: list[LocalizationResult], model_path: str, threshold_px: fl
 
 
 def table(results: list[LocalizationResult]) -> str:
-    """A short human-readable table (cm, degrees are not needed here: centre in metres)."""
-    rows = [("image", "status", "inliers", "ratio", "err px", "centre x y z (m)", "ms", "reason")]
+    """A short human-readable table (cm, degrees are not needed here: centre in metres). ``keyframes``: the
+    keyframe pose's inliers and how its keyframes were chosen, or - where the pose is the network's."""
+    rows = [("image", "status", "inliers", "ratio", "err px", "keyframes", "centre x y z (m)", "ms", "reason")]
     for r in results:
         c = r.camera_center
         rows.append((r.image, r.status, str(r.inliers) if r.points else "-", f"{r.inlier_ratio:.2f}" if r.points else "-",
                      f"{r.reprojection_error_px:.2f}" if math.isfinite(r.reprojection_error_px) else "-",
+                     f"{r.keyframe_inliers} ({r.keyframe_mode})" if r.refinement else "-",
                      " ".join(f"{v:+.3f}" for v in c) if c is not None else "-", f"{r.time_ms:.0f}", r.reason))
     widths = [max(len(row[i]) for row in rows) for i in range(len(rows[0]) - 1)]
     return "\n".join("  ".join(v.ljust(wd) for v, wd in zip(row[:-1], widths)) + "  " + row[-1] for row in rows)
