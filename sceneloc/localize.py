@@ -1,7 +1,9 @@
 """``sceneloc localize``: a trained model and photos in, camera poses (and whether to trust them) out.
 
 Per image: read it, find its intrinsics (:mod:`sceneloc.queries`), predict scene coordinates (network),
-RANSAC PnP + refinement (:mod:`sceneloc.pnp`). The output formats are described in data_specs/localization_output.md.
+RANSAC PnP + refinement (:mod:`sceneloc.pnp`), then, where the model has keyframes, ORB matches with those near
+that pose or like the image (:mod:`sceneloc.keyframes`). The output formats are described in
+data_specs/localization_output.md.
 """
 from __future__ import annotations
 
