@@ -47,7 +47,6 @@ class Keyframes:
     descriptors: np.ndarray  # (M, 32) uint8 ORB
     xyz: np.ndarray  # (M, 3) float32 world points, metres
     gem: np.ndarray  # (N, C) float32, unit length
-    _axes: np.ndarray | None = field(default=None, repr=False)
 
     def __len__(self) -> int:
         return len(self.names)

@@ -73,7 +73,7 @@ class TrainConfig:
     # without fast bf16 a full buffer costs ~100 s on one CPU thread, more than a short warm-up's budget
     buffer_max_share: float = 0.5
     # training views kept as keyframes (ORB features lifted with their depth maps, sceneloc/keyframes.py) for
-    # precise queries; 0: none. Scenes without depth maps get none
+    # precise queries; 0: none. Only with depth supervision: scenes without depth maps (or trained without) get none
     keyframes: int = MAX_KEYFRAMES
     tilt_deg: float = 0.0  # perspective augmentation (end to end and the buffer's augmented passes), degrees
     checkpoint_minutes: float = 2.0
@@ -330,7 +330,7 @@ def _train(scene, model_path, minutes, iterations, supervision, device, resume, 
                          "inlier_fraction_10px": float(np.mean(recent["inl"])), "device": str(dev), "seed": cfg.seed}}
     if state.get("int8"):  # activation ranges for int8 queries on a CPU (sceneloc/int8.py)
         meta["int8"] = state["int8"]
-    if "keyframes" not in ctx and cfg.keyframes:  # no head phase ran last (head_fraction 0)
+    if "keyframes" not in ctx and _wants_keyframes(cfg, ts):  # no head phase ran last (head_fraction 0)
         from .keyframes import build_keyframes
 
         t_kf = time.monotonic()
@@ -370,7 +370,7 @@ def _run_phase(kind: str, phase: int, net: SceneCoordNet, ctx: dict, state: dict
             if "keyframes" not in ctx:  # not checkpointed: a resumed run builds them again
                 t_kf = time.monotonic()
                 ctx["keyframes"] = build_keyframes(ctx["scene"], fuse_conv_bn(net.encoder).eval(), ts.reference_K(),
-                                                   cfg.keyframes, progress) if cfg.keyframes else None
+                                                   cfg.keyframes, progress) if _wants_keyframes(cfg, ts) else None
                 ctx["keyframe_seconds"] = round(time.monotonic() - t_kf, 1)
         if state["phase_step"] == 0:  # building the buffer (and calibrating) is part of the budget
             state["elapsed"] += time.monotonic() - t0
@@ -448,6 +448,12 @@ def _run_phase(kind: str, phase: int, net: SceneCoordNet, ctx: dict, state: dict
         prm.requires_grad_(True)
 
 
+def _wants_keyframes(cfg: TrainConfig, ts: TrainingSet) -> bool:
+    """Keyframes lift corners with the depth maps: only where training may use them (``--supervision none`` or
+    ``sfm`` on a scene with depth maps means: do as if there were none)."""
+    return bool(cfg.keyframes) and ts.supervision == "depth"
+
+
 def _int8_record(encoder: torch.nn.Module, ts: TrainingSet) -> dict | None:
     """Activation ranges for int8 queries (:mod:`sceneloc.int8`) from evenly spaced training views."""
     from . import int8
@@ -487,7 +493,7 @@ def add_parser(sub) -> None:
                         "head alone on the pretrained features before training end to end")
     p.add_argument("--keyframes", type=int, default=MAX_KEYFRAMES,
                    help="training views kept as keyframes for precise queries (ORB features lifted with the depth "
-                        "maps; scenes without depth get none); 0: none")
+                        "maps; only with depth supervision); 0: none")
     p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
     p.add_argument("--threads", type=int, default=None,
                    help="torch CPU threads (default: all cores; on a machine busy with other work 1 is much faster)")

@@ -208,3 +208,13 @@ def test_trained_model_keeps_keyframes_and_localizes_with_them(tmp_path, kf_scen
     assert doc["results"][0]["keyframe_mode"] in ("prior", "retrieval")
     # without depth maps there is nothing to lift the corners with: no keyframes, and a clear refusal above
     assert build_keyframes(tmp_path, None, scene.K) is None
+
+
+def test_no_keyframes_without_depth_supervision(tiny_scene, tmp_path):
+    import sceneloc
+
+    model = tmp_path / "poses_only.pt"
+    sceneloc.train(tiny_scene, model, minutes=None, iterations=6, supervision="none", progress=False)
+    payload = read_model_payload(model)
+    assert "keyframes" not in payload and "keyframes" not in payload["meta"]
+    assert sceneloc.Localizer(model, device="cpu").refine == "none"
