@@ -244,6 +244,8 @@ class Localizer:
         if kr.ok:
             res.status, res.reason, res.cam_from_world = "ok", "", kr.cam_from_world
             res.refinement, res.keyframe_mode, res.keyframe_inliers = "keyframes", kr.mode, kr.inliers
+        elif not res.ok:  # both failed: say why for both
+            res.reason = f"{res.reason}; {kr.reason or 'keyframes: the pose is implausibly far from the scene'}"
         res.time_ms_keyframes = 1000 * (time.perf_counter() - t)
         return kr.ok
 

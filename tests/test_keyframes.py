@@ -195,6 +195,10 @@ def test_trained_model_keeps_keyframes_and_localizes_with_them(tmp_path, kf_scen
         errors.append(pose_error(r.cam_from_world, f.cam_from_world)[0] if r.ok else np.inf)
     # 40 steps of training give no poses of their own here; the keyframes find most, within millimetres
     assert np.median(errors) < 0.01 and np.mean(np.isfinite(errors)) >= 0.7, errors
+    # an image that no keyframe resembles fails, with the network's reason and the keyframes' one
+    noise = np.random.default_rng(1).integers(0, 256, (scene.height, scene.width, 3), dtype=np.uint8)
+    r = loc.localize(noise, K=scene.K)
+    assert not r.ok and r.cam_from_world is None and "keyframes by descriptor" in r.reason
     none = sceneloc.Localizer(model, device="cpu", refine="none")
     r = none.localize(scene.test[0].color_path)
     assert r.refinement == "" and r.time_ms_keyframes == 0
