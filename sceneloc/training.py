@@ -330,14 +330,9 @@ def _train(scene, model_path, minutes, iterations, supervision, device, resume, 
                          "inlier_fraction_10px": float(np.mean(recent["inl"])), "device": str(dev), "seed": cfg.seed}}
     if state.get("int8"):  # activation ranges for int8 queries on a CPU (sceneloc/int8.py)
         meta["int8"] = state["int8"]
-    if "keyframes" not in ctx and _wants_keyframes(cfg, ts):  # no head phase ran last (head_fraction 0)
-        from .keyframes import build_keyframes
-
-        t_kf = time.monotonic()
-        ctx["keyframes"] = build_keyframes(scene, fuse_conv_bn(net.encoder).eval(), ts.reference_K(), cfg.keyframes,
-                                           progress)
-        ctx["keyframe_seconds"] = round(time.monotonic() - t_kf, 1)
-    keyframes = ctx.get("keyframes")
+    if "keyframes" not in ctx:  # no head phase ran last (head_fraction 0)
+        _add_keyframes(ctx, net, progress)
+    keyframes = ctx["keyframes"]
     if keyframes is not None:
         meta["keyframes"] = {"count": len(keyframes), "points": int(keyframes.offsets[-1]),
                              "seconds": ctx["keyframe_seconds"]}
@@ -352,7 +347,6 @@ def _run_phase(kind: str, phase: int, net: SceneCoordNet, ctx: dict, state: dict
                recent: dict, progress: bool) -> None:
     """One phase: ``kind`` "e2e" = end to end on crops, "head" = head only on the feature buffer."""
     from .buffer import build_buffer, head_flat
-    from .keyframes import build_keyframes
 
     cfg, ts, dev, px = ctx["cfg"], ctx["ts"], ctx["dev"], ctx["px"]
     rng = np.random.default_rng(cfg.seed + 7919 * phase + state["phase_step"])
@@ -368,10 +362,7 @@ def _run_phase(kind: str, phase: int, net: SceneCoordNet, ctx: dict, state: dict
             if "int8" not in state:
                 state["int8"] = _int8_record(net.encoder, ts)
             if "keyframes" not in ctx:  # not checkpointed: a resumed run builds them again
-                t_kf = time.monotonic()
-                ctx["keyframes"] = build_keyframes(ctx["scene"], fuse_conv_bn(net.encoder).eval(), ts.reference_K(),
-                                                   cfg.keyframes, progress) if _wants_keyframes(cfg, ts) else None
-                ctx["keyframe_seconds"] = round(time.monotonic() - t_kf, 1)
+                _add_keyframes(ctx, net, progress)
         if state["phase_step"] == 0:  # building the buffer (and calibrating) is part of the budget
             state["elapsed"] += time.monotonic() - t0
             state["phase_elapsed"] += time.monotonic() - t0
@@ -448,10 +439,18 @@ def _run_phase(kind: str, phase: int, net: SceneCoordNet, ctx: dict, state: dict
         prm.requires_grad_(True)
 
 
-def _wants_keyframes(cfg: TrainConfig, ts: TrainingSet) -> bool:
-    """Keyframes lift corners with the depth maps: only where training may use them (``--supervision none`` or
-    ``sfm`` on a scene with depth maps means: do as if there were none)."""
-    return bool(cfg.keyframes) and ts.supervision == "depth"
+def _add_keyframes(ctx: dict, net: SceneCoordNet, progress: bool) -> None:
+    """``ctx["keyframes"]`` (None where there are none) and ``ctx["keyframe_seconds"]``, from the final encoder.
+
+    Keyframes lift corners with the depth maps, so only where training may use them: ``--supervision none`` or
+    ``sfm`` on a scene with depth maps means: do as if there were none."""
+    from .keyframes import build_keyframes
+
+    cfg, ts = ctx["cfg"], ctx["ts"]
+    t0 = time.monotonic()
+    ctx["keyframes"] = build_keyframes(ctx["scene"], fuse_conv_bn(net.encoder).eval(), ts.reference_K(),
+                                       cfg.keyframes, progress) if cfg.keyframes and ts.supervision == "depth" else None
+    ctx["keyframe_seconds"] = round(time.monotonic() - t0, 1)
 
 
 def _int8_record(encoder: torch.nn.Module, ts: TrainingSet) -> dict | None:
