@@ -15,7 +15,9 @@ import cv2
 import numpy as np
 import torch
 
-MAX_KEYFRAMES = 150
+# 75 keyframes of 1000 corners: 3.3 MB. On a 5-minute model of the default room (150 test
+# frames, guided matching): 150 keyframes gave a median of 0.063 cm (6.5 MB), 75 0.065 cm, 150 of 500 corners 0.097 cm
+MAX_KEYFRAMES = 75
 ORB_FEATURES = 1000  # per keyframe and per query
 ORB_FAST_THRESHOLD = 10  # OpenCV's default (20) finds too few corners on smooth walls
 # one scale: keyframes are picked near the query, so scales match, and the finest corners pin poses best.
@@ -56,11 +58,8 @@ class Keyframes:
         return self.descriptors[a:b], self.xyz[a:b]
 
     def nearest(self, cam_from_world: np.ndarray, k: int) -> np.ndarray:
-        """The k keyframes closest to a camera by distance (m) plus viewing-direction angle / 30 degrees."""
-        world_from_cam = np.linalg.inv(cam_from_world)
-        dist = np.linalg.norm(self.world_from_cam[:, :3, 3] - world_from_cam[:3, 3], axis=1)
-        cos = np.clip(self.world_from_cam[:, :3, 2] @ world_from_cam[:3, 2], -1, 1)
-        return np.argsort(dist + np.degrees(np.arccos(cos)) / 30.0)[:k]
+        """The k keyframes closest to a camera by :func:`view_distance`."""
+        return np.argsort(view_distance(self.world_from_cam, np.linalg.inv(cam_from_world)))[:k]
 
     def most_similar(self, gem_c: np.ndarray, k: int) -> np.ndarray:
         return np.argsort(-(self.gem @ gem_c))[:k]
@@ -81,6 +80,13 @@ class Keyframes:
                 and kf.descriptors.shape == (int(kf.offsets[-1]), 32) and kf.xyz.shape == (int(kf.offsets[-1]), 3)):
             raise ValueError("keyframe arrays do not fit together")
         return kf
+
+
+def view_distance(world_from_cam_n44: np.ndarray, world_from_cam_44: np.ndarray) -> np.ndarray:
+    """How far apart views are: camera distance (m) plus the angle between viewing directions / 30 degrees."""
+    dist = np.linalg.norm(world_from_cam_n44[:, :3, 3] - world_from_cam_44[:3, 3], axis=1)
+    cos = np.clip(world_from_cam_n44[:, :3, 2] @ world_from_cam_44[:3, 2], -1, 1)
+    return dist + np.degrees(np.arccos(cos)) / 30.0
 
 
 def orb(features: int = ORB_FEATURES):
@@ -126,14 +132,31 @@ class RefineResult:
     mode: str = ""  # "prior" (keyframes near the network's pose) or "retrieval" (by descriptor)
 
 
-def _matches(kf: Keyframes, ids, uv_n2: np.ndarray, des: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _matches(kf: Keyframes, ids, uv_n2: np.ndarray, des: np.ndarray, K: np.ndarray | None = None,
+             cam_from_world: np.ndarray | None = None, gate_px: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """Ratio-tested ORB matches of the query's corners with keyframes ``ids``: (query uv (n, 2), world xyz (n, 3)).
+
+    With a prior ``cam_from_world`` only pairs whose keyframe point projects within ``gate_px`` of the query
+    corner are compared (OpenCV skips masked pairs), so the ratio test weighs only the candidates near the
+    prior, and matching costs less.
+    """
+    from .geometry import project
+
     matcher = cv2.BFMatcher(cv2.NORM_HAMMING)
+    q32 = uv_n2.astype(np.float32)
     q, p = [], []
     for i in ids:
         kdes, kxyz = kf.features(int(i))
         if len(kdes) < 2:
             continue
-        for m in matcher.knnMatch(des, kdes, k=2):
+        mask = None
+        if cam_from_world is not None:
+            proj, z = project(K, cam_from_world, kxyz.astype(np.float64))
+            p32 = np.where(z[:, None] > 0, proj, -1e6).astype(np.float32)
+            # squared distances by one small product: ten times faster than broadcasting the differences
+            d2 = (q32 * q32).sum(1)[:, None] + (p32 * p32).sum(1)[None] - 2 * q32 @ p32.T
+            mask = (d2 < gate_px * gate_px).view(np.uint8)
+        for m in (matcher.knnMatch(des, kdes, k=2) if mask is None else matcher.knnMatch(des, kdes, k=2, mask=mask)):
             if len(m) == 2 and m[0].distance < RATIO * m[1].distance:
                 q.append(m[0].queryIdx)
                 p.append(kxyz[m[0].trainIdx])
@@ -158,8 +181,6 @@ def refine_pose(kf: Keyframes, gray_hw: np.ndarray, K: np.ndarray, prior_cam_fro
     similar by the global descriptor ``gem_c`` are matched with no gate. ``gray_hw`` is the query at the size
     ``K`` describes.
     """
-    from .geometry import project
-
     w = gray_hw.shape[1]
     uv, des = detect(gray_hw, detector)
     if len(uv) < min_inliers:
@@ -169,11 +190,7 @@ def refine_pose(kf: Keyframes, gray_hw: np.ndarray, K: np.ndarray, prior_cam_fro
     if prior_cam_from_world is not None:
         ids = kf.nearest(prior_cam_from_world, PRIOR_KEYFRAMES)
         tried = set(ids.tolist())
-        quv, xyz = _matches(kf, ids, uv, des)
-        if len(quv):
-            proj, z = project(K, prior_cam_from_world, xyz)
-            gate = (z > 0) & (np.linalg.norm(proj - quv, axis=1) < GATE_PX * w / 640.0)
-            quv, xyz = quv[gate], xyz[gate]
+        quv, xyz = _matches(kf, ids, uv, des, K, prior_cam_from_world, GATE_PX * w / 640.0)
         r = _solve(quv, xyz, K, w, 200, min_inliers)
         if r.ok:
             return RefineResult(True, "", r.cam_from_world, r.num_inliers, len(quv), sorted(tried), "prior")
@@ -210,6 +227,9 @@ def build_keyframes(scene_root, encoder: torch.nn.Module, net_K: np.ndarray, max
     frames = scene.train
     if not frames or any(f.depth_path is None for f in frames):
         return None
+    # every n-th view, not farthest-point sampling over the poses: queries come from where the camera went, and
+    # farthest-point picks the odd outlying views (75 keyframes, 5-minute model, default room: median 0.074 cm
+    # against 0.065)
     idx = np.unique(np.linspace(0, len(frames) - 1, min(max_keyframes, len(frames))).round().astype(int))
     device = next(encoder.parameters()).device
     det = orb()

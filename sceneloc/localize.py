@@ -205,9 +205,11 @@ class Localizer:
         xyz, uv, gem_c = predict_query(self.model, rgb, K, int8=self.precision == "int8", descriptor=use_kf)
         t2 = time.perf_counter()
         thr = threshold_for_width(self.threshold_px, w)
-        # with keyframes the network's pose is only their prior: its robust polish (7 ms) waits until they fail
+        # with keyframes the network's pose is only their prior: its LM rounds (2 ms) are skipped and its robust
+        # polish (7 ms) waits until they fail
         r = solve_pose(uv, xyz, K, threshold_px=thr, iterations=self.iterations, min_inliers=self.min_inliers,
-                       min_inlier_ratio=self.min_inlier_ratio, robust_scale=0.0 if use_kf else ROBUST_SCALE)
+                       min_inlier_ratio=self.min_inlier_ratio, robust_scale=0.0 if use_kf else ROBUST_SCALE,
+                       lm=not use_kf)
         t3 = time.perf_counter()
         res = LocalizationResult(name, "ok" if r.ok else "failed", r.reason, r.cam_from_world, w, h, K, source,
                                  r.num_inliers, r.num_points, r.median_reprojection_error_px, thr,
