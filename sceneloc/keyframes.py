@@ -49,6 +49,7 @@ class Keyframes:
     descriptors: np.ndarray  # (M, 32) uint8 ORB
     xyz: np.ndarray  # (M, 3) float32 world points, metres
     gem: np.ndarray  # (N, C) float32, unit length
+    lift: str = "depth"  # where the points came from: "depth" maps or "triangulation" from the training poses
 
     def __len__(self) -> int:
         return len(self.names)
@@ -69,12 +70,13 @@ class Keyframes:
         return {"names": list(self.names), "world_from_cam": torch.from_numpy(self.world_from_cam.astype(np.float64)),
                 "offsets": torch.from_numpy(self.offsets.astype(np.int64)),
                 "descriptors": torch.from_numpy(np.ascontiguousarray(self.descriptors, np.uint8)),
-                "xyz": torch.from_numpy(self.xyz.astype(np.float32)), "gem": torch.from_numpy(self.gem.astype(np.float16))}
+                "xyz": torch.from_numpy(self.xyz.astype(np.float32)), "gem": torch.from_numpy(self.gem.astype(np.float16)),
+                "lift": self.lift}
 
     @classmethod
     def from_payload(cls, d: dict) -> "Keyframes":
         kf = cls(list(d["names"]), d["world_from_cam"].numpy(), d["offsets"].numpy(), d["descriptors"].numpy(),
-                 d["xyz"].numpy(), d["gem"].float().numpy())
+                 d["xyz"].numpy(), d["gem"].float().numpy(), str(d.get("lift", "depth")))
         n = len(kf.names)
         if not (kf.world_from_cam.shape == (n, 4, 4) and kf.offsets.shape == (n + 1,) and kf.gem.shape[0] == n
                 and kf.descriptors.shape == (int(kf.offsets[-1]), 32) and kf.xyz.shape == (int(kf.offsets[-1]), 3)):
@@ -206,45 +208,3 @@ def refine_pose(kf: Keyframes, gray_hw: np.ndarray, K: np.ndarray, prior_cam_fro
             return RefineResult(True, "", r.cam_from_world, r.num_inliers, len(quv), sorted(map(int, ids)), "retrieval")
         reason = f"{reason}; keyframes by descriptor: {r.reason}" if tried else f"keyframes by descriptor: {r.reason}"
     return RefineResult(False, reason)
-
-
-@torch.no_grad()
-def build_keyframes(scene_root, encoder: torch.nn.Module, net_K: np.ndarray, max_keyframes: int = MAX_KEYFRAMES,
-                    progress: bool = True) -> Keyframes | None:
-    """Keyframes of a 7-Scenes-format scene's training split, or None where it has no depth maps.
-
-    ``encoder`` (BatchNorm folded, eval mode) gives the global descriptors at the network's scale ``net_K``,
-    as :func:`sceneloc.model.predict_query` does for a query.
-    """
-    from tqdm import tqdm
-
-    from .data import is_scene_folder, load_scene
-    from .model import resize_for_network, to_network_input
-
-    if max_keyframes <= 0 or not is_scene_folder(scene_root):
-        return None
-    scene = load_scene(scene_root)
-    frames = scene.train
-    if not frames or any(f.depth_path is None for f in frames):
-        return None
-    # every n-th view, not farthest-point sampling over the poses: queries come from where the camera went, and
-    # farthest-point picks the odd outlying views (75 keyframes, 5-minute model, default room: median 0.074 cm
-    # against 0.065)
-    idx = np.unique(np.linspace(0, len(frames) - 1, min(max_keyframes, len(frames))).round().astype(int))
-    device = next(encoder.parameters()).device
-    det = orb()
-    names, poses, offsets, descs, points, gems = [], [], [0], [], [], []
-    for i in tqdm(idx, desc="train: keyframes", unit="view", disable=not progress):
-        f = frames[i]
-        rgb = scene.load_color(f)
-        uv, des = detect(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY), det)
-        xyz, ok = lift(uv, scene.load_depth(f), scene.K, f.world_from_cam)
-        x = to_network_input(resize_for_network(rgb, scene.K, net_K)).to(device)
-        names.append(f.name)
-        poses.append(f.world_from_cam)
-        descs.append(des[ok])
-        points.append(xyz[ok].astype(np.float32))
-        offsets.append(offsets[-1] + int(ok.sum()))
-        gems.append(gem(encoder(x.contiguous(memory_format=torch.channels_last))))
-    return Keyframes(names, np.array(poses), np.array(offsets, np.int64), np.concatenate(descs).reshape(-1, 32),
-                     np.concatenate(points).reshape(-1, 3), np.array(gems, np.float32))

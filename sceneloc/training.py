@@ -72,8 +72,8 @@ class TrainConfig:
     # at most this share of a head phase's time budget goes to building its buffer (views in random order):
     # without fast bf16 a full buffer costs ~100 s on one CPU thread, more than a short warm-up's budget
     buffer_max_share: float = 0.5
-    # training views kept as keyframes (ORB features lifted with their depth maps, sceneloc/keyframes.py) for
-    # precise queries; 0: none. Only with depth supervision: scenes without depth maps (or trained without) get none
+    # training views kept as keyframes for precise queries (sceneloc/keyframes.py): ORB features lifted with
+    # their depth maps, or triangulated from the training poses without depth supervision; 0: none
     keyframes: int = MAX_KEYFRAMES
     tilt_deg: float = 0.0  # perspective augmentation (end to end and the buffer's augmented passes), degrees
     checkpoint_minutes: float = 2.0
@@ -335,7 +335,7 @@ def _train(scene, model_path, minutes, iterations, supervision, device, resume, 
     keyframes = ctx["keyframes"]
     if keyframes is not None:
         meta["keyframes"] = {"count": len(keyframes), "points": int(keyframes.offsets[-1]),
-                             "seconds": ctx["keyframe_seconds"]}
+                             "seconds": ctx["keyframe_seconds"], "lift": keyframes.lift}
     nbytes = save_model(model_path, net.eval(), meta, keyframes=keyframes)
     ckpt.unlink(missing_ok=True)
     return TrainResult(model_path=model_path, iterations=state["step"], seconds=state["elapsed"],
@@ -442,14 +442,14 @@ def _run_phase(kind: str, phase: int, net: SceneCoordNet, ctx: dict, state: dict
 def _add_keyframes(ctx: dict, net: SceneCoordNet, progress: bool) -> None:
     """``ctx["keyframes"]`` (None where there are none) and ``ctx["keyframe_seconds"]``, from the final encoder.
 
-    Keyframes lift corners with the depth maps, so only where training may use them: ``--supervision none`` or
-    ``sfm`` on a scene with depth maps means: do as if there were none."""
-    from .keyframes import build_keyframes
+    Keyframes lift corners with the depth maps only where training may use them (``--supervision none`` or
+    ``sfm`` on a scene with depth maps means: do as if there were none); elsewhere they triangulate them."""
+    from .keyframes_build import build_keyframes
 
     cfg, ts = ctx["cfg"], ctx["ts"]
     t0 = time.monotonic()
     ctx["keyframes"] = build_keyframes(ctx["scene"], fuse_conv_bn(net.encoder).eval(), ts.reference_K(),
-                                       cfg.keyframes, progress) if cfg.keyframes and ts.supervision == "depth" else None
+                                       cfg.keyframes, progress, use_depth=ts.supervision == "depth") if cfg.keyframes else None
     ctx["keyframe_seconds"] = round(time.monotonic() - t0, 1)
 
 
@@ -492,7 +492,7 @@ def add_parser(sub) -> None:
                         "head alone on the pretrained features before training end to end")
     p.add_argument("--keyframes", type=int, default=MAX_KEYFRAMES,
                    help="training views kept as keyframes for precise queries (ORB features lifted with the depth "
-                        "maps; only with depth supervision); 0: none")
+                        "maps, or triangulated from the training poses without depth supervision); 0: none")
     p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
     p.add_argument("--threads", type=int, default=None,
                    help="torch CPU threads (default: all cores; on a machine busy with other work 1 is much faster)")

@@ -1,4 +1,5 @@
-"""Keyframe refinement (sceneloc/keyframes.py): lifted ORB points, poses from them, the model file, the CLI."""
+"""Keyframe refinement (sceneloc/keyframes.py, keyframes_build.py): lifted and triangulated ORB points, poses from
+them, the model file, the CLI."""
 import subprocess
 import sys
 from pathlib import Path
@@ -10,7 +11,8 @@ import torch
 from sceneloc.data import load_scene
 from sceneloc.encoders import pretrained_encoder
 from sceneloc.geometry import invert_rigid, make_rigid, pose_error, project
-from sceneloc.keyframes import Keyframes, build_keyframes, detect, gem, lift, refine_pose
+from sceneloc.keyframes import Keyframes, detect, gem, lift, refine_pose
+from sceneloc.keyframes_build import build_keyframes
 from sceneloc.model import (fuse_conv_bn, load_model, read_model_payload, resize_for_network, save_model,
                             to_network_input, write_payload)
 
@@ -210,15 +212,53 @@ def test_trained_model_keeps_keyframes_and_localizes_with_them(tmp_path, kf_scen
     doc = json.loads(out.read_text())
     assert doc["refine"] == "keyframes" and doc["results"][0]["refinement"] == "keyframes"
     assert doc["results"][0]["keyframe_mode"] in ("prior", "retrieval")
-    # without depth maps there is nothing to lift the corners with: no keyframes, and a clear refusal above
+    # a folder that is neither a scene nor a map has no training views: no keyframes
     assert build_keyframes(tmp_path, None, scene.K) is None
 
 
-def test_no_keyframes_without_depth_supervision(tiny_scene, tmp_path):
+@pytest.fixture(scope="module")
+def triangulated(kf_scene, encoder) -> Keyframes:
+    scene = load_scene(kf_scene)
+    return build_keyframes(kf_scene, encoder, scene.K, max_keyframes=20, progress=False, use_depth=False)
+
+
+def test_triangulated_points_lie_on_the_depth_maps(kf_scene, triangulated):
+    """Without depth, corners triangulated from the poses have the depth their keyframe's depth map holds."""
+    scene = load_scene(kf_scene)
+    assert triangulated.lift == "triangulation" and len(triangulated) == 20
+    assert triangulated.offsets[-1] >= 20 * 50, triangulated.offsets[-1]  # a usable share of the corners
+    frames = {f.name: f for f in scene.train}
+    rel = []
+    for k, name in enumerate(triangulated.names):
+        f = frames[name]
+        _, xyz = triangulated.features(k)
+        uv, z = project(scene.K, f.cam_from_world, xyz.astype(np.float64))
+        depth = scene.load_depth(f)
+        ui = np.clip(uv[:, 0].astype(int), 0, scene.width - 1)
+        vi = np.clip(uv[:, 1].astype(int), 0, scene.height - 1)
+        d = depth[vi, ui]
+        rel.append(np.abs(z - d)[d > 0] / d[d > 0])
+    rel = np.concatenate(rel)
+    assert np.median(rel) < 0.01 and np.mean(rel < 0.05) > 0.9, (np.median(rel), np.mean(rel < 0.05))
+
+
+def test_triangulated_keyframes_refine_a_prior(kf_scene, triangulated):
+    scene = load_scene(kf_scene)
+    errors = []
+    for f in scene.test[::2]:
+        r = refine_pose(triangulated, _gray(scene, f), scene.K, _perturbed(f.cam_from_world, 0.04, 1.5))
+        errors.append(pose_error(r.cam_from_world, f.cam_from_world)[0] if r.ok else np.inf)
+    # looser than with depth (5 mm): at 320x240, with keyframes far apart, a triangulated point is a centimetre
+    # or so off where a depth map's is exact; still, the prior's 4 cm more than halves
+    assert np.median(errors) < 0.02 and np.mean(np.isfinite(errors)) >= 0.8, errors
+
+
+def test_training_without_depth_supervision_triangulates(kf_scene, tmp_path):
     import sceneloc
 
     model = tmp_path / "poses_only.pt"
-    sceneloc.train(tiny_scene, model, minutes=None, iterations=6, supervision="none", progress=False)
+    sceneloc.train(kf_scene, model, minutes=None, iterations=6, supervision="none", keyframes=10, progress=False)
     payload = read_model_payload(model)
-    assert "keyframes" not in payload and "keyframes" not in payload["meta"]
-    assert sceneloc.Localizer(model, device="cpu").refine == "none"
+    assert payload["meta"]["keyframes"]["lift"] == "triangulation" and payload["meta"]["keyframes"]["count"] == 10
+    assert load_model(model).keyframes.lift == "triangulation"
+    assert sceneloc.Localizer(model, device="cpu").refine == "keyframes"

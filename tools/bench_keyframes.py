@@ -16,7 +16,8 @@ import numpy as np
 import torch
 
 from sceneloc.data import load_scene
-from sceneloc.keyframes import MAX_KEYFRAMES, build_keyframes
+from sceneloc.keyframes import MAX_KEYFRAMES
+from sceneloc.keyframes_build import build_keyframes
 from sceneloc.localize import Localizer
 from sceneloc.metrics import frame_errors
 from sceneloc.model import fuse_conv_bn, load_model, read_model_payload, write_payload
