@@ -4,7 +4,10 @@ Builds keyframes for MODEL from SCENE's training views (as training does at its 
 them to OUT (default: MODEL's name + ``.kf.pt``), then localizes the test frames with ``Localizer`` with and
 without the refinement, alternating per frame so that both see the same machine load.
 
-    python tools/bench_keyframes.py MODEL SCENE [--keyframes 150] [--max-test 300] [--threads 2]
+    python tools/bench_keyframes.py MODEL SCENE [--keyframes 75] [--lift depth|triangulation] [--max-test 300]
+
+``--lift triangulation`` ignores the scene's depth maps and triangulates the corners from the training poses,
+as training does for scenes without depth.
 """
 from __future__ import annotations
 
@@ -23,17 +26,21 @@ from sceneloc.metrics import frame_errors
 from sceneloc.model import fuse_conv_bn, load_model, read_model_payload, write_payload
 
 
-def with_keyframes(model_path: Path, scene: Path, out: Path, count: int) -> tuple[float, int]:
+def with_keyframes(model_path: Path, scene: Path, out: Path, count: int, lift: str = "depth") -> tuple[float, int]:
     """Write MODEL plus keyframes to ``out``; returns (seconds to build them, keyframe points)."""
     model = load_model(model_path)
     t0 = time.perf_counter()
-    kf = build_keyframes(scene, fuse_conv_bn(model.net.encoder).eval(), model.K, count, progress=True)
+    kf = build_keyframes(scene, fuse_conv_bn(model.net.encoder).eval(), model.K, count, progress=True,
+                         use_depth=lift == "depth")
     secs = time.perf_counter() - t0
     if kf is None:
-        raise SystemExit(f"{scene}: no depth maps, so no keyframes")
+        raise SystemExit(f"{scene}: no training views to build keyframes from")
+    if kf.lift != lift:
+        raise SystemExit(f"{scene}: no depth maps; use --lift triangulation")
     payload = read_model_payload(model_path)
     payload["keyframes"] = kf.to_payload()
-    payload["meta"]["keyframes"] = {"count": len(kf), "points": int(kf.offsets[-1]), "seconds": round(secs, 1)}
+    payload["meta"]["keyframes"] = {"count": len(kf), "points": int(kf.offsets[-1]), "seconds": round(secs, 1),
+                                    "lift": kf.lift}
     write_payload(out, payload)
     return secs, int(kf.offsets[-1])
 
@@ -52,14 +59,15 @@ def main() -> None:
     ap.add_argument("scene", type=Path)
     ap.add_argument("--out", type=Path)
     ap.add_argument("--keyframes", type=int, default=MAX_KEYFRAMES)
+    ap.add_argument("--lift", choices=["depth", "triangulation"], default="depth")
     ap.add_argument("--max-test", type=int, default=300)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--precision", default="auto")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     out = a.out or a.model.with_suffix(".kf.pt")
-    secs, points = with_keyframes(a.model, a.scene, out, a.keyframes)
-    print(f"{a.keyframes} keyframes, {points} points, built in {secs:.1f} s; {out} is {out.stat().st_size / 1e6:.1f} MB "
+    secs, points = with_keyframes(a.model, a.scene, out, a.keyframes, a.lift)
+    print(f"{a.keyframes} keyframes ({a.lift}), {points} points, built in {secs:.1f} s; {out} is {out.stat().st_size / 1e6:.1f} MB "
           f"(without: {a.model.stat().st_size / 1e6:.1f} MB)")
     scene = load_scene(a.scene)
     test = scene.test[:: max(1, len(scene.test) // a.max_test)][: a.max_test]
