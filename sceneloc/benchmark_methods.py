@@ -74,8 +74,11 @@ def run_sceneloc(scene: Scene, train_source: Path, model_path: Path, reuse: bool
         before_queries()
     localizer = Localizer(model_path, device=device, precision=precision, refine=refine)
     run.notes.append(f"queries with the encoder in {localizer.precision}")
-    run.notes.append("poses refined with ORB matches against the model's keyframes" if localizer.refine == "keyframes"
-                     else "poses from the network alone (no keyframe refinement)")
+    if localizer.refine == "keyframes":
+        how = "lifted with depth maps" if localizer.model.keyframes.lift == "depth" else "triangulated from the training poses"
+        run.notes.append(f"poses refined with ORB matches against the model's keyframes ({how})")
+    else:
+        run.notes.append("poses from the network alone (no keyframe refinement)")
 
     def fn(image):
         r = localizer.localize(image, K=scene.K)

@@ -25,6 +25,11 @@ ORB_FAST_THRESHOLD = 10  # OpenCV's default (20) finds too few corners on smooth
 # 8 levels 98.7% within 5cm/5deg, median 0.168 cm; 4 levels 99.3%, 0.125 cm; 2 levels 99.7%, 0.114 cm;
 # 1 level 100%, 0.103 cm
 ORB_LEVELS = 1
+# photo collections (``sceneloc map`` folders) are another matter: their views are metres apart and see the same
+# surfaces at other scales. On 22 of Lund's 29 street photos (5-minute model, 7 held out) one scale triangulated
+# 338 points and no held-out photo matched its keyframes; 8 scales (1.2 apart, ORB's default) 1632 points and 3
+# of 7 photos matched, their errors 0.2-3.1% of the scene's depth against the network's 1.2-27%
+ORB_LEVELS_PHOTOS = 8
 RATIO = 0.8  # Lowe's ratio test on Hamming distances
 PRIOR_KEYFRAMES = 3  # keyframes matched when the network gave a pose
 RETRIEVAL_KEYFRAMES = 3  # keyframes matched when it did not
@@ -35,6 +40,12 @@ MIN_INLIERS = 30
 # test model a wrong pose had 32 inliers of 259 matches (12%); in the default room's hard test frames right ones
 # had 42-57 of 110-134 (33-45%), and elsewhere 65-511 (more than 40%)
 RETRIEVAL_MIN_SHARE = 0.25
+# near a wrong network pose the gate lets through matches that agree by chance: two wrong poses (0.67 and 0.80 m
+# off) had 11% and 23% of their gated matches as inliers (55 of 496, 216 of 934), where the 831 right ones on
+# four models (5- and 1-minute, two rooms, lifted and triangulated points) had at least 51%, and those of a small
+# test scene's rough triangulated points 25-59%. So a pose with fewer must beat what retrieval finds, and like a
+# retrieved pose have at least RETRIEVAL_MIN_SHARE (a Lund photo's wrong pose: 33 of 190; right ones 28-50%)
+PRIOR_CONFIDENT_SHARE = 0.5
 DEPTH_EDGE = 0.05  # a corner whose 5x5 neighbourhood spans more depth than this share of its own is on an edge
 GEM_P = 3.0
 
@@ -50,6 +61,7 @@ class Keyframes:
     xyz: np.ndarray  # (M, 3) float32 world points, metres
     gem: np.ndarray  # (N, C) float32, unit length
     lift: str = "depth"  # where the points came from: "depth" maps or "triangulation" from the training poses
+    orb_levels: int = ORB_LEVELS  # the scales ORB looked at, in keyframes and so in queries
 
     def __len__(self) -> int:
         return len(self.names)
@@ -71,12 +83,13 @@ class Keyframes:
                 "offsets": torch.from_numpy(self.offsets.astype(np.int64)),
                 "descriptors": torch.from_numpy(np.ascontiguousarray(self.descriptors, np.uint8)),
                 "xyz": torch.from_numpy(self.xyz.astype(np.float32)), "gem": torch.from_numpy(self.gem.astype(np.float16)),
-                "lift": self.lift}
+                "lift": self.lift, "orb_levels": int(self.orb_levels)}
 
     @classmethod
     def from_payload(cls, d: dict) -> "Keyframes":
         kf = cls(list(d["names"]), d["world_from_cam"].numpy(), d["offsets"].numpy(), d["descriptors"].numpy(),
-                 d["xyz"].numpy(), d["gem"].float().numpy(), str(d.get("lift", "depth")))
+                 d["xyz"].numpy(), d["gem"].float().numpy(), str(d.get("lift", "depth")),
+                 int(d.get("orb_levels", ORB_LEVELS)))
         n = len(kf.names)
         if not (kf.world_from_cam.shape == (n, 4, 4) and kf.offsets.shape == (n + 1,) and kf.gem.shape[0] == n
                 and kf.descriptors.shape == (int(kf.offsets[-1]), 32) and kf.xyz.shape == (int(kf.offsets[-1]), 3)):
@@ -91,8 +104,8 @@ def view_distance(world_from_cam_n44: np.ndarray, world_from_cam_44: np.ndarray)
     return dist + np.degrees(np.arccos(cos)) / 30.0
 
 
-def orb(features: int = ORB_FEATURES):
-    return cv2.ORB_create(nfeatures=features, fastThreshold=ORB_FAST_THRESHOLD, nlevels=ORB_LEVELS)
+def orb(features: int = ORB_FEATURES, levels: int = ORB_LEVELS):
+    return cv2.ORB_create(nfeatures=features, fastThreshold=ORB_FAST_THRESHOLD, nlevels=levels)
 
 
 def detect(gray_hw: np.ndarray, detector=None) -> tuple[np.ndarray, np.ndarray]:
@@ -166,12 +179,15 @@ def _matches(kf: Keyframes, ids, uv_n2: np.ndarray, des: np.ndarray, K: np.ndarr
 
 
 def _solve(uv, xyz, K, width, iterations, min_inliers):
-    # EPnP RANSAC, LM, then pycolmap's Cauchy polish (as for the network's cells). Same model as above, 3
-    # keyframes near the pose: median 0.087 cm without the polish, 0.067 cm with it, for about 5 ms more
+    # OpenCV's USAC (P3P samples, MSAC), LM, then pycolmap's Cauchy polish (as for the network's cells). Same model
+    # as above, 3 keyframes near the pose: median 0.087 cm without the polish, 0.067 cm with it, for about 5 ms
+    # more. USAC rather than EPnP RANSAC: 3-point samples need a quarter of the iterations where few matches
+    # agree (retrieval, up to 2000: 100 ms of EPnP on a Lund photo); 150 test frames, alternating, the same
+    # medians on a 1- and a 5-minute model, the keyframe step 21.7 against 22.6 ms and 30.8 against 31.4 ms
     from .pnp import solve_pose
 
     return solve_pose(uv, xyz, K, threshold_px=THRESHOLD_PX * width / 640.0, iterations=iterations,
-                      min_inliers=min_inliers, flags=cv2.SOLVEPNP_EPNP)
+                      min_inliers=min_inliers, flags=None)
 
 
 def refine_pose(kf: Keyframes, gray_hw: np.ndarray, K: np.ndarray, prior_cam_from_world: np.ndarray | None = None,
@@ -180,8 +196,10 @@ def refine_pose(kf: Keyframes, gray_hw: np.ndarray, K: np.ndarray, prior_cam_fro
 
     With ``prior_cam_from_world`` (the network's pose) the keyframes nearest it are matched and only matches
     that reproject within ``GATE_PX`` under it count; failing that, or without a prior, the keyframes most
-    similar by the global descriptor ``gem_c`` are matched with no gate. ``gray_hw`` is the query at the size
-    ``K`` describes.
+    similar by the global descriptor ``gem_c`` are matched with no gate. A pose near the prior that fewer than
+    ``PRIOR_CONFIDENT_SHARE`` of its matches agree with stands only if retrieval finds none with more inliers,
+    and one with fewer than ``RETRIEVAL_MIN_SHARE`` never.
+    ``gray_hw`` is the query at the size ``K`` describes.
     """
     w = gray_hw.shape[1]
     uv, des = detect(gray_hw, detector)
@@ -189,14 +207,20 @@ def refine_pose(kf: Keyframes, gray_hw: np.ndarray, K: np.ndarray, prior_cam_fro
         return RefineResult(False, f"keyframes: only {len(uv)} ORB corners in the query")
     tried: set[int] = set()
     reason = "keyframes: no prior pose and no descriptor"
+    weak = None  # a pose near the prior that too few of its matches agree with
     if prior_cam_from_world is not None:
         ids = kf.nearest(prior_cam_from_world, PRIOR_KEYFRAMES)
         tried = set(ids.tolist())
         quv, xyz = _matches(kf, ids, uv, des, K, prior_cam_from_world, GATE_PX * w / 640.0)
         r = _solve(quv, xyz, K, w, 200, min_inliers)
+        if r.ok and r.num_inliers < RETRIEVAL_MIN_SHARE * len(quv):
+            r.ok, r.reason = False, f"only {r.num_inliers} of {len(quv)} matches agree"
         if r.ok:
-            return RefineResult(True, "", r.cam_from_world, r.num_inliers, len(quv), sorted(tried), "prior")
-        reason = f"keyframes near the network's pose: {r.reason}"
+            weak = RefineResult(True, "", r.cam_from_world, r.num_inliers, len(quv), sorted(tried), "prior")
+            if r.num_inliers >= PRIOR_CONFIDENT_SHARE * len(quv):
+                return weak
+        else:
+            reason = f"keyframes near the network's pose: {r.reason}"
     if gem_c is not None:
         ids = [i for i in kf.most_similar(gem_c, RETRIEVAL_KEYFRAMES + len(tried)) if int(i) not in tried]
         ids = ids[:RETRIEVAL_KEYFRAMES]
@@ -204,7 +228,7 @@ def refine_pose(kf: Keyframes, gray_hw: np.ndarray, K: np.ndarray, prior_cam_fro
         r = _solve(quv, xyz, K, w, 2000, min_inliers)
         if r.ok and r.num_inliers < RETRIEVAL_MIN_SHARE * len(quv):
             r.ok, r.reason = False, f"only {r.num_inliers} of {len(quv)} matches agree"
-        if r.ok:
+        if r.ok and (weak is None or r.num_inliers > weak.inliers):
             return RefineResult(True, "", r.cam_from_world, r.num_inliers, len(quv), sorted(map(int, ids)), "retrieval")
         reason = f"{reason}; keyframes by descriptor: {r.reason}" if tried else f"keyframes by descriptor: {r.reason}"
-    return RefineResult(False, reason)
+    return weak or RefineResult(False, reason)

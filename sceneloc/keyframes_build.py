@@ -15,7 +15,7 @@ import cv2
 import numpy as np
 import torch
 
-from .keyframes import MAX_KEYFRAMES, RATIO, Keyframes, detect, gem, lift, orb, view_distance
+from .keyframes import MAX_KEYFRAMES, ORB_LEVELS, ORB_LEVELS_PHOTOS, RATIO, Keyframes, detect, gem, lift, orb, view_distance
 
 # the nearest other keyframes, whose corners a keyframe's corners are matched with to triangulate them. On a 5-minute
 # model of the default room, 75 keyframes, 150 test frames: 3 partners gave 44.7k points and, by an earlier version,
@@ -38,9 +38,10 @@ class View:
     load_depth: Callable[[], np.ndarray] | None = None  # metres at the colour image's pixels, 0 = invalid
 
 
-def training_views(root: str | Path, use_depth: bool) -> list[View] | None:
+def training_views(root: str | Path, use_depth: bool) -> tuple[list[View], bool] | None:
     """The training views of a 7-Scenes-format scene or a ``sceneloc map`` folder (registered images), with
-    their depth maps where ``use_depth`` and every view has one; None for anything else."""
+    their depth maps where ``use_depth`` and every view has one, and whether they are a photo collection (a map
+    folder) rather than video; None for anything else."""
     from .data import is_scene_folder, load_scene, read_color
 
     root = Path(root)
@@ -48,13 +49,13 @@ def training_views(root: str | Path, use_depth: bool) -> list[View] | None:
         scene = load_scene(root)
         depth = use_depth and bool(scene.train) and all(f.depth_path is not None for f in scene.train)
         return [View(f.name, lambda f=f: scene.load_color(f), scene.K, f.world_from_cam,
-                     (lambda f=f: scene.load_depth(f)) if depth else None) for f in scene.train]
+                     (lambda f=f: scene.load_depth(f)) if depth else None) for f in scene.train], False
     if (root / "map.json").is_file():
         from .mapping import load_map
 
         m = load_map(root)
         return [View(im.name, lambda im=im: read_color(im.path), im.K, np.linalg.inv(im.cam_from_world))
-                for im in m.images if im.registered]
+                for im in m.images if im.registered], True
     return None
 
 
@@ -62,19 +63,21 @@ def training_views(root: str | Path, use_depth: bool) -> list[View] | None:
 def build_keyframes(root, encoder: torch.nn.Module, net_K: np.ndarray, max_keyframes: int = MAX_KEYFRAMES,
                     progress: bool = True, use_depth: bool = True) -> Keyframes | None:
     """Keyframes from up to ``max_keyframes`` evenly spaced training views of ``root``, or None where there are
-    no views (or fewer than two to triangulate from).
+    no views (or fewer than two to triangulate from, or no corner with a point).
 
     ``encoder`` (BatchNorm folded, eval mode) gives the global descriptors at the network's scale ``net_K``,
     as :func:`sceneloc.model.predict_query` does for a query. Points come from the depth maps where
-    ``use_depth`` and the views have them, else by :func:`triangulate`; ``Keyframes.lift`` says which.
+    ``use_depth`` and the views have them, else by :func:`triangulate`; ``Keyframes.lift`` says which. ORB
+    looks at one scale in video (7-Scenes-format scenes), at ``ORB_LEVELS_PHOTOS`` in photo collections.
     """
     from tqdm import tqdm
 
     from .model import resize_for_network, to_network_input
 
-    views = training_views(root, use_depth) if max_keyframes > 0 else None
-    if not views:
+    found = training_views(root, use_depth) if max_keyframes > 0 else None
+    if not found or not found[0]:
         return None
+    views, photos = found
     depth = views[0].load_depth is not None
     if not depth and len(views) < 2:
         return None
@@ -83,7 +86,8 @@ def build_keyframes(root, encoder: torch.nn.Module, net_K: np.ndarray, max_keyfr
     # against 0.065)
     idx = np.unique(np.linspace(0, len(views) - 1, min(max_keyframes, len(views))).round().astype(int))
     device = next(encoder.parameters()).device
-    det = orb()
+    levels = ORB_LEVELS_PHOTOS if photos else ORB_LEVELS
+    det = orb(levels=levels)
     picked, corners, detected, gems = [views[i] for i in idx], [], {}, []
     for i, v in zip(idx, tqdm(picked, desc="train: keyframes", unit="view", disable=not progress)):
         rgb = v.load_rgb()
@@ -98,10 +102,12 @@ def build_keyframes(root, encoder: torch.nn.Module, net_K: np.ndarray, max_keyfr
     if not depth:
         corners = triangulate(views, idx, detected, det)
     offsets = np.cumsum([0] + [len(d) for d, _ in corners]).astype(np.int64)
+    if offsets[-1] == 0:
+        return None
     return Keyframes([v.name for v in picked], np.array([v.world_from_cam for v in picked]), offsets,
                      np.concatenate([d for d, _ in corners]).reshape(-1, 32),
                      np.concatenate([p for _, p in corners]).reshape(-1, 3).astype(np.float32),
-                     np.array(gems, np.float32), "depth" if depth else "triangulation")
+                     np.array(gems, np.float32), "depth" if depth else "triangulation", levels)
 
 
 def triangulate(views: list[View], keyframes: np.ndarray, corners: dict[int, tuple[np.ndarray, np.ndarray, int]],

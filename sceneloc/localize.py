@@ -197,7 +197,7 @@ class Localizer:
 
     def _solve(self, rgb: np.ndarray, K: np.ndarray, source: str, name: str, t0: float) -> LocalizationResult:
         from .model import predict_query
-        from .pnp import ROBUST_SCALE, refine_robust, solve_pose
+        from .pnp import ROBUST_SCALE, refine_lm, refine_robust, solve_pose
 
         h, w = rgb.shape[:2]
         use_kf = self.refine == "keyframes"
@@ -220,9 +220,10 @@ class Localizer:
                 res.status, res.cam_from_world = "failed", None
         if use_kf and not self._refine_with_keyframes(res, rgb, gem_c) and res.ok:
             t4 = time.perf_counter()
+            # the network's pose stands: it gets the LM rounds and the polish that --refine none gives it
             valid = np.isfinite(uv).all(1) & np.isfinite(xyz).all(1)
-            res.cam_from_world, _, _ = refine_robust(res.cam_from_world, uv[valid], xyz[valid], r.inlier_mask[valid],
-                                                     K, thr)
+            pose, err, inl = refine_lm(res.cam_from_world, uv[valid], xyz[valid], r.inlier_mask[valid], K, thr)
+            res.cam_from_world, _, _ = refine_robust(pose, uv[valid], xyz[valid], inl, K, thr, errors_n=err)
             res.time_ms_ransac += 1000 * (time.perf_counter() - t4)
         res.time_ms = 1000 * (time.perf_counter() - t0)
         return res
@@ -236,7 +237,7 @@ class Localizer:
 
         t = time.perf_counter()
         if self._orb is None:
-            self._orb = orb()  # 600 corners instead of 1000: 8 ms less, median 0.089 cm instead of 0.067
+            self._orb = orb(levels=self.model.keyframes.orb_levels)  # 600 corners instead of 1000: 8 ms less, median 0.089 cm instead of 0.067
         kr = refine_pose(self.model.keyframes, cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY), res.K,
                          res.cam_from_world if res.ok else None, gem_c, detector=self._orb)
         if kr.ok:

@@ -177,7 +177,7 @@ class ModelFile:
 
     net: SceneCoordNet
     meta: dict = field(default_factory=dict)
-    keyframes: object = None  # sceneloc.keyframes.Keyframes, where training had depth maps
+    keyframes: object = None  # sceneloc.keyframes.Keyframes (None in files without them)
     _inference_net: SceneCoordNet | None = field(default=None, repr=False)
     _int8_encoder: nn.Module | None = field(default=None, repr=False)
 

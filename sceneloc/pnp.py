@@ -134,20 +134,8 @@ def solve_pose(uv_n2: np.ndarray, xyz_n3: np.ndarray, K: np.ndarray, threshold_p
     inliers = err < threshold_px
     t1 = time.perf_counter()
     if refine and inliers.sum() >= 4:
-        for _ in range(2 if lm else 0):  # refine, re-collect inliers, refine again only if they changed
-            r, t = rvec_tvec_from_cam_from_world(cam_from_world)
-            # (3, 1) vectors: OpenCV silently skips the refinement when given flat (3,) arrays
-            r, t = cv2.solvePnPRefineLM(np.ascontiguousarray(xyz[inliers]), np.ascontiguousarray(uv[inliers]), K,
-                                        None, r.reshape(3, 1).copy(), t.reshape(3, 1).copy())
-            refined = cam_from_world_from_rvec_tvec(r, t)
-            err_new = reprojection_errors(uv, xyz, K, refined)
-            inl_new = err_new < threshold_px
-            if inl_new.sum() < inliers.sum() * 0.9 or not np.all(np.isfinite(refined)):
-                break  # refinement drifted (should not happen on sane data): keep the RANSAC pose
-            changed = not np.array_equal(inl_new, inliers)
-            cam_from_world, err, inliers = refined, err_new, inl_new
-            if not changed or inliers.sum() < 4:
-                break
+        if lm:
+            cam_from_world, err, inliers = refine_lm(cam_from_world, uv, xyz, inliers, K, threshold_px, err)
         if robust_scale > 0 and inliers.sum() >= 4:
             cam_from_world, err, inliers = refine_robust(cam_from_world, uv, xyz, inliers, K, threshold_px,
                                                          robust_scale, err)
@@ -177,6 +165,29 @@ def solve_pose(uv_n2: np.ndarray, xyz_n3: np.ndarray, K: np.ndarray, threshold_p
         result.reason = (f"degenerate inliers: the {result.num_inliers} inlier points span only {100 * spread:.1f} cm "
                          f"at {depth:.2f} m")
     return result
+
+
+def refine_lm(cam_from_world: np.ndarray, uv_n2: np.ndarray, xyz_n3: np.ndarray, inliers_n: np.ndarray, K: np.ndarray,
+              threshold_px: float, errors_n: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`solve_pose`'s LM rounds (OpenCV) on the inliers: refine, re-collect the inliers within
+    ``threshold_px``, refine again only if they changed. Returns (cam_from_world, reprojection errors, inliers)."""
+    err = reprojection_errors(uv_n2, xyz_n3, K, cam_from_world) if errors_n is None else errors_n
+    inliers = inliers_n
+    for _ in range(2):
+        r, t = rvec_tvec_from_cam_from_world(cam_from_world)
+        # (3, 1) vectors: OpenCV silently skips the refinement when given flat (3,) arrays
+        r, t = cv2.solvePnPRefineLM(np.ascontiguousarray(xyz_n3[inliers]), np.ascontiguousarray(uv_n2[inliers]), K,
+                                    None, r.reshape(3, 1).copy(), t.reshape(3, 1).copy())
+        refined = cam_from_world_from_rvec_tvec(r, t)
+        err_new = reprojection_errors(uv_n2, xyz_n3, K, refined)
+        inl_new = err_new < threshold_px
+        if inl_new.sum() < inliers.sum() * 0.9 or not np.all(np.isfinite(refined)):
+            break  # refinement drifted (should not happen on sane data): keep the pose given
+        changed = not np.array_equal(inl_new, inliers)
+        cam_from_world, err, inliers = refined, err_new, inl_new
+        if not changed or inliers.sum() < 4:
+            break
+    return cam_from_world, err, inliers
 
 
 def refine_robust(cam_from_world: np.ndarray, uv_n2: np.ndarray, xyz_n3: np.ndarray, inliers_n: np.ndarray,

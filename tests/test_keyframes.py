@@ -249,8 +249,9 @@ def test_triangulated_keyframes_refine_a_prior(kf_scene, triangulated):
         r = refine_pose(triangulated, _gray(scene, f), scene.K, _perturbed(f.cam_from_world, 0.04, 1.5))
         errors.append(pose_error(r.cam_from_world, f.cam_from_world)[0] if r.ok else np.inf)
     # looser than with depth (5 mm): at 320x240, with keyframes far apart, a triangulated point is a centimetre
-    # or so off where a depth map's is exact; still, the prior's 4 cm more than halves
-    assert np.median(errors) < 0.02 and np.mean(np.isfinite(errors)) >= 0.8, errors
+    # or so off where a depth map's is exact, and a quarter of the matches or more must agree; still, the prior's
+    # 4 cm more than halves in most frames
+    assert np.median(errors) < 0.02 and np.mean(np.isfinite(errors)) >= 0.7, errors
 
 
 def test_training_without_depth_supervision_triangulates(kf_scene, tmp_path):

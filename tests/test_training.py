@@ -223,6 +223,9 @@ def test_map_folder_targets_and_tracks_agree_with_geometry(tiny_scene, tmp_path)
     assert np.median(errs) < 1.0
     r = training.train(tmp_path / "map", tmp_path / "m.pt", minutes=None, iterations=10, **FAST)
     assert r.supervision == "sfm" and r.model_path.exists()
+    # a map folder is a photo collection: its keyframes are triangulated, with ORB at several scales
+    kf = load_model(r.model_path).keyframes
+    assert kf.lift == "triangulation" and kf.orb_levels == 8 and kf.offsets[-1] > 0
 
 
 def test_head_warmup_runs_head_then_end_to_end_then_head(tiny_scene, tmp_path, monkeypatch):
