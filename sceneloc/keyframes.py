@@ -3,7 +3,8 @@
 The regressor predicts one point per 8x8-pixel cell, about a centimetre off, and that caps a query's pose at
 a centimetre or two. A training view with a depth map pins points far more precisely. So training keeps
 up to ``MAX_KEYFRAMES`` evenly spaced training views as keyframes: their ORB features (OpenCV), lifted to
-world points with the view's depth, and a global descriptor (GeM of the final encoder's features). A query
+world points with the view's depth (or, without depth, triangulated from the training poses:
+:mod:`sceneloc.keyframes_build`), and a global descriptor (GeM of the final encoder's features). A query
 matches its own ORB features to the keyframes nearest its network pose (or, when the network found no pose,
 to those most like it by descriptor) and solves PnP again on those matches (:func:`refine_pose`).
 """
@@ -168,7 +169,7 @@ def _matches(kf: Keyframes, ids, uv_n2: np.ndarray, des: np.ndarray, K: np.ndarr
         if cam_from_world is not None:
             proj, z = project(K, cam_from_world, kxyz.astype(np.float64))
             p32 = np.where(z[:, None] > 0, proj, -1e6).astype(np.float32)
-            # squared distances by one small product: ten times faster than broadcasting the differences
+            # squared distances by one small product: 0.8 ms for 1000x1000, broadcasting the differences 6.7
             d2 = (q32 * q32).sum(1)[:, None] + (p32 * p32).sum(1)[None] - 2 * q32 @ p32.T
             mask = (d2 < gate_px * gate_px).view(np.uint8)
         for m in (matcher.knnMatch(des, kdes, k=2) if mask is None else matcher.knnMatch(des, kdes, k=2, mask=mask)):

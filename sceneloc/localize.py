@@ -237,7 +237,8 @@ class Localizer:
 
         t = time.perf_counter()
         if self._orb is None:
-            self._orb = orb(levels=self.model.keyframes.orb_levels)  # 600 corners instead of 1000: 8 ms less, median 0.089 cm instead of 0.067
+            # the keyframes' scales; 600 corners instead of 1000: 8 ms less, median 0.089 cm instead of 0.067
+            self._orb = orb(levels=self.model.keyframes.orb_levels)
         kr = refine_pose(self.model.keyframes, cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY), res.K,
                          res.cam_from_world if res.ok else None, gem_c, detector=self._orb)
         if kr.ok:

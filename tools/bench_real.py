@@ -6,7 +6,8 @@
 3. The reference poses of the test images are moved into the training map's frame by the sim3 that maps
    the shared training cameras' centres (pycolmap.estimate_sim3d).
 4. Each encoder trains for ``--minutes`` on the training map (SfM points as targets, tracks for the
-   multi-view loss); sceneloc and the SIFT baseline localize the test images (undistorted, reference K).
+   multi-view loss); sceneloc (with its keyframes, triangulated from the training poses, and with the network
+   alone) and the SIFT baseline localize the test images (undistorted, reference K).
 
 SfM has no metric scale, so translation errors are given relative to the spread of the training cameras
 (the RMS distance of their centres to their mean); rotation errors are in degrees.
@@ -105,10 +106,13 @@ def main() -> None:
     for enc in args.encoder:
         model = out / f"model_{enc}_{args.minutes:g}min.pt"
         r = train(out / "map_train", model, minutes=args.minutes, encoder=enc, device="cpu", threads=args.threads)
-        loc = Localizer(model, device="cpu")
-        poses = [loc.localize(im.path, K=im.K).cam_from_world for _, im in queries]
-        rows[f"sceneloc {enc}"] = {"iterations": r.iterations, **score(poses)}
-        print(enc, rows[f"sceneloc {enc}"], flush=True)
+        for refine in ("auto", "none"):  # with the keyframes (where the model has them) and the network alone
+            loc = Localizer(model, device="cpu", refine=refine)
+            poses = [loc.localize(im.path, K=im.K).cam_from_world for _, im in queries]
+            key = f"sceneloc {enc}" + (", network alone" if refine == "none" else
+                                       ", keyframes" if loc.refine == "keyframes" else "")
+            rows[key] = {"iterations": r.iterations, **score(poses)}
+            print(key, rows[key], flush=True)
     sift = SiftBaseline(out / "map_train")
     poses = []
     for _, im in queries:
