@@ -42,7 +42,7 @@ MIN_INLIERS = 30
 # had 42-57 of 110-134 (33-45%), and elsewhere 65-511 (more than 40%)
 RETRIEVAL_MIN_SHARE = 0.25
 # near a wrong network pose the gate lets through matches that agree by chance: two wrong poses (0.67 and 0.80 m
-# off) had 11% and 23% of their gated matches as inliers (55 of 496, 216 of 934), where the 831 right ones on
+# off) had 11% and 23% of their gated matches as inliers (55 of 496, 216 of 934), where the 922 right ones on
 # four models (5- and 1-minute, two rooms, lifted and triangulated points) had at least 51%, and those of a small
 # test scene's rough triangulated points 25-59%. So a pose with fewer must beat what retrieval finds, and like a
 # retrieved pose have at least RETRIEVAL_MIN_SHARE (a Lund photo's wrong pose: 33 of 190; right ones 28-50%)
