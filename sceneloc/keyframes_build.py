@@ -15,7 +15,9 @@ import cv2
 import numpy as np
 import torch
 
-from .keyframes import MAX_KEYFRAMES, ORB_LEVELS, ORB_LEVELS_PHOTOS, RATIO, Keyframes, detect, gem, lift, orb, view_distance
+from .geometry import invert_rigid, to_rigid3d
+from .keyframes import (MAX_KEYFRAMES, ORB_LEVELS, ORB_LEVELS_PHOTOS, RATIO, Keyframes, detect, gem, lift, orb,
+                        view_distance)
 
 # the nearest other keyframes, whose corners a keyframe's corners are matched with to triangulate them. On a 5-minute
 # model of the default room, 75 keyframes, 150 test frames: 3 partners gave 44.7k points and, by an earlier version,
@@ -88,19 +90,19 @@ def build_keyframes(root, encoder: torch.nn.Module, net_K: np.ndarray, max_keyfr
     device = next(encoder.parameters()).device
     levels = ORB_LEVELS_PHOTOS if photos else ORB_LEVELS
     det = orb(levels=levels)
-    picked, corners, detected, gems = [views[i] for i in idx], [], {}, []
-    for i, v in zip(idx, tqdm(picked, desc="train: keyframes", unit="view", disable=not progress)):
+    picked, corners, detected, gems = [views[i] for i in idx], [], [], []
+    for v in tqdm(picked, desc="train: keyframes", unit="view", disable=not progress):
         rgb = v.load_rgb()
         uv, des = detect(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY), det)
         if depth:
             xyz, ok = lift(uv, v.load_depth(), v.K, v.world_from_cam)
             corners.append((des[ok], xyz[ok]))
         else:
-            detected[int(i)] = (uv, des, rgb.shape[1])
+            detected.append((uv, des, rgb.shape[1]))
         x = to_network_input(resize_for_network(rgb, v.K, net_K)).to(device)
         gems.append(gem(encoder(x.contiguous(memory_format=torch.channels_last))))
     if not depth:
-        corners = triangulate(views, idx, detected, det)
+        corners = triangulate(picked, detected)
     offsets = np.cumsum([0] + [len(d) for d, _ in corners]).astype(np.int64)
     if offsets[-1] == 0:
         return None
@@ -110,49 +112,41 @@ def build_keyframes(root, encoder: torch.nn.Module, net_K: np.ndarray, max_keyfr
                      np.array(gems, np.float32), "depth" if depth else "triangulation", levels)
 
 
-def triangulate(views: list[View], keyframes: np.ndarray, corners: dict[int, tuple[np.ndarray, np.ndarray, int]],
-                detector=None) -> list[tuple[np.ndarray, np.ndarray]]:
-    """(descriptors, world points) of the corners that triangulate, for each of the views ``keyframes``.
+def triangulate(views: list[View], corners: list[tuple[np.ndarray, np.ndarray, int]]
+                ) -> list[tuple[np.ndarray, np.ndarray]]:
+    """(descriptors, world points) of the corners that triangulate, for each of the keyframes ``views``, from
+    their ``corners`` = (uv, descriptors, image width).
 
-    ``corners`` maps a view's index to its (uv, descriptors, image width); partner views' corners are
-    detected as needed and added to it. A keyframe's corner is matched (ratio test) with the corners of the
-    ``PARTNERS`` other keyframes nearest it by :func:`view_distance` (keyframes, not all training views: the
-    next views of a video are too close for a baseline). A match counts where its Sampson distance under the two poses is
-    within ``EPIPOLAR_PX``. The point is pycolmap's multi-view triangulation from the corner and all its counted
+    A keyframe's corner is matched (ratio test) with the corners of the ``PARTNERS`` other keyframes nearest it
+    by :func:`view_distance` (keyframes, not all training views: the next views of a video are too close for a
+    baseline). A match counts where its Sampson distance (pycolmap) under the two poses is within
+    ``EPIPOLAR_PX``. The point is pycolmap's multi-view triangulation from the corner and all its counted
     matches; views where it lies behind the camera or reprojects farther than ``REPROJECTION_PX`` are dropped
     and it is triangulated again from the rest, and it is kept where ``MIN_VIEWS`` views agree and two of their
     rays meet at ``MIN_ANGLE_DEG`` or more.
     """
     poses = np.array([v.world_from_cam for v in views])
-    cam_from_world = [np.linalg.inv(p)[:3] for p in poses]
-    rays: dict[int, np.ndarray] = {}
-
-    def corners_of(k: int):
-        if k not in corners:
-            rgb = views[k].load_rgb()
-            uv, des = detect(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY), detector)
-            corners[k] = (uv, des, rgb.shape[1])
-        if k not in rays:
-            r = np.c_[corners[k][0], np.ones(len(corners[k][0]))] @ np.linalg.inv(views[k].K).T
-            rays[k] = r / np.linalg.norm(r, axis=1, keepdims=True)
-        return corners[k]
-
+    cam_from_world = [invert_rigid(p) for p in poses]
+    rays = []
+    for v, (uv, _, _) in zip(views, corners):
+        r = np.c_[uv, np.ones(len(uv))] @ np.linalg.inv(v.K).T
+        rays.append(r / np.linalg.norm(r, axis=1, keepdims=True))
     matcher = cv2.BFMatcher(cv2.NORM_HAMMING)
     out = []
-    for i in map(int, keyframes):
-        uv_i, des_i, width = corners_of(i)
+    for i, (uv_i, des_i, width) in enumerate(corners):
         obs: list[list[tuple[int, int]]] = [[] for _ in range(len(uv_i))]  # (view, corner) per corner
-        others = [int(j) for j in keyframes if j != i]
-        for j in [others[r] for r in np.argsort(view_distance(poses[others], poses[i]))[:PARTNERS]]:
-            uv_j, des_j, _ = corners_of(j)
+        for j in [int(j) for j in np.argsort(view_distance(poses, poses[i])) if j != i][:PARTNERS]:
+            uv_j, des_j, _ = corners[j]
             if len(des_i) < 2 or len(des_j) < 2:
                 continue
-            good = [m[0] for m in matcher.knnMatch(des_i, des_j, k=2) if len(m) == 2 and m[0].distance < RATIO * m[1].distance]
+            good = [m[0] for m in matcher.knnMatch(des_i, des_j, k=2)
+                    if len(m) == 2 and m[0].distance < RATIO * m[1].distance]
             if not good:
                 continue
             a = np.array([m.queryIdx for m in good])
             b = np.array([m.trainIdx for m in good])
-            ok = _sampson(uv_i[a], uv_j[b], views[i].K, views[j].K, cam_from_world[i], cam_from_world[j]) < EPIPOLAR_PX * width / 640.0
+            d = _sampson_px(uv_i[a], uv_j[b], views[i].K, views[j].K, cam_from_world[j] @ poses[i])
+            ok = d < EPIPOLAR_PX * width / 640.0
             for qa, tb in zip(a[ok], b[ok]):
                 obs[qa].append((j, int(tb)))
         keep, xyz = [], []
@@ -167,19 +161,14 @@ def triangulate(views: list[View], keyframes: np.ndarray, corners: dict[int, tup
     return out
 
 
-def _sampson(uv1: np.ndarray, uv2: np.ndarray, K1: np.ndarray, K2: np.ndarray, c1_from_w: np.ndarray,
-             c2_from_w: np.ndarray) -> np.ndarray:
-    """Sampson distances (px) of matches uv1 <-> uv2 under the fundamental matrix the two poses imply."""
-    R = c2_from_w[:, :3] @ c1_from_w[:, :3].T
-    t = c2_from_w[:, 3] - R @ c1_from_w[:, 3]
-    tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
-    F = np.linalg.inv(K2).T @ tx @ R @ np.linalg.inv(K1)
-    x1 = np.c_[uv1, np.ones(len(uv1))]
-    x2 = np.c_[uv2, np.ones(len(uv2))]
-    Fx1, Ftx2 = x1 @ F.T, x2 @ F
-    num = np.einsum("ni,ni->n", x2, Fx1) ** 2
-    den = Fx1[:, 0] ** 2 + Fx1[:, 1] ** 2 + Ftx2[:, 0] ** 2 + Ftx2[:, 1] ** 2
-    return np.sqrt(num / np.maximum(den, 1e-12))
+def _sampson_px(uv1: np.ndarray, uv2: np.ndarray, K1: np.ndarray, K2: np.ndarray,
+                cam2_from_cam1: np.ndarray) -> np.ndarray:
+    """Sampson distances (px) of matches uv1 <-> uv2 under the fundamental matrix of the two views' relative pose."""
+    import pycolmap
+
+    E = pycolmap.essential_matrix_from_pose(to_rigid3d(cam2_from_cam1))
+    F = np.linalg.inv(K2).T @ E @ np.linalg.inv(K1)
+    return np.sqrt(np.asarray(pycolmap.compute_squared_sampson_error(uv1, uv2, F)))
 
 
 def _triangulate_one(obs: list[tuple[int, int]], corners, rays, views: list[View], cam_from_world: list[np.ndarray],
@@ -188,11 +177,12 @@ def _triangulate_one(obs: list[tuple[int, int]], corners, rays, views: list[View
     import pycolmap
 
     for _ in range(2):  # once with all views, once more without those that disagree
-        X = pycolmap.triangulate_multi_view_point([cam_from_world[k] for k, _ in obs], np.array([rays[k][c] for k, c in obs]))
+        X = pycolmap.triangulate_multi_view_point([cam_from_world[k][:3] for k, _ in obs],
+                                                  np.array([rays[k][c] for k, c in obs]))
         if X is None:
             return None
         X = np.asarray(X, np.float64).reshape(3)
-        Xc = np.array([cam_from_world[k] @ np.r_[X, 1.0] for k, _ in obs])
+        Xc = np.array([cam_from_world[k][:3] @ np.r_[X, 1.0] for k, _ in obs])
         err = np.array([np.linalg.norm((views[k].K @ x)[:2] / x[2] - corners[k][0][c]) if x[2] > 0 else np.inf
                         for (k, c), x in zip(obs, Xc)])
         agree = err <= max_px
@@ -203,5 +193,5 @@ def _triangulate_one(obs: list[tuple[int, int]], corners, rays, views: list[View
             return None
     else:
         return None
-    dirs = np.array([cam_from_world[k][:, :3].T @ (x / np.linalg.norm(x)) for (k, _), x in zip(obs, Xc)])  # world axes
+    dirs = np.array([cam_from_world[k][:3, :3].T @ (x / np.linalg.norm(x)) for (k, _), x in zip(obs, Xc)])  # world axes
     return X if np.degrees(np.arccos(np.clip((dirs @ dirs.T).min(), -1, 1))) >= MIN_ANGLE_DEG else None

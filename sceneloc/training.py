@@ -448,8 +448,9 @@ def _add_keyframes(ctx: dict, net: SceneCoordNet, progress: bool) -> None:
 
     cfg, ts = ctx["cfg"], ctx["ts"]
     t0 = time.monotonic()
-    ctx["keyframes"] = build_keyframes(ctx["scene"], fuse_conv_bn(net.encoder).eval(), ts.reference_K(),
-                                       cfg.keyframes, progress, use_depth=ts.supervision == "depth") if cfg.keyframes else None
+    ctx["keyframes"] = None if not cfg.keyframes else build_keyframes(
+        ctx["scene"], fuse_conv_bn(net.encoder).eval(), ts.reference_K(), cfg.keyframes, progress,
+        use_depth=ts.supervision == "depth")
     ctx["keyframe_seconds"] = round(time.monotonic() - t0, 1)
 
 
