@@ -89,6 +89,26 @@ def test_prior_pose_is_refined_to_millimetres(kf_scene, keyframes):
     assert np.median(errors) < 0.005, errors
 
 
+def test_gated_matches_reproject_within_the_gate(kf_scene, keyframes):
+    """With a prior, every match's point projects within the gate of its corner under that prior, in front of
+    the camera; the true pose's matches are mostly right to a few pixels."""
+    from sceneloc.keyframes import _matches
+
+    scene = load_scene(kf_scene)
+    f = scene.test[3]
+    uv, des = detect(_gray(scene, f))
+    prior = _perturbed(f.cam_from_world, 0.04, 1.5)
+    ids = keyframes.nearest(prior, 3)
+    for gate in (10.0, 40.0):
+        quv, xyz = _matches(keyframes, ids, uv, des, scene.K, prior, gate)
+        proj, z = project(scene.K, prior, xyz)
+        assert len(quv) >= 30 and (z > 0).all()
+        assert np.linalg.norm(proj - quv, axis=1).max() < gate
+    true_proj, _ = project(scene.K, f.cam_from_world, xyz)
+    assert np.median(np.linalg.norm(true_proj - quv, axis=1)) < 2.0
+    assert len(_matches(keyframes, ids, uv, des, scene.K, prior, 1e-3)[0]) == 0
+
+
 def test_retrieval_finds_the_pose_without_a_prior(kf_scene, keyframes, encoder):
     scene = load_scene(kf_scene)
     ok = 0
