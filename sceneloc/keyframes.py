@@ -147,6 +147,11 @@ class RefineResult:
     keyframes: list[int] = field(default_factory=list)
     mode: str = ""  # "prior" (keyframes near the network's pose) or "retrieval" (by descriptor)
 
+    @property
+    def confident(self) -> bool:
+        """A pose near the prior that at least ``PRIOR_CONFIDENT_SHARE`` of its matches agree with."""
+        return self.ok and self.mode == "prior" and self.inliers >= PRIOR_CONFIDENT_SHARE * self.matches
+
 
 def _matches(kf: Keyframes, ids, uv_n2: np.ndarray, des: np.ndarray, K: np.ndarray | None = None,
              cam_from_world: np.ndarray | None = None, gate_px: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
@@ -195,7 +200,8 @@ def _solve(uv, xyz, K, width, iterations, min_inliers):
 
 
 def refine_pose(kf: Keyframes, gray_hw: np.ndarray, K: np.ndarray, prior_cam_from_world: np.ndarray | None = None,
-                gem_c: np.ndarray | None = None, detector=None, min_inliers: int = MIN_INLIERS) -> RefineResult:
+                gem_c: np.ndarray | None = None, detector=None, min_inliers: int = MIN_INLIERS,
+                corners: tuple[np.ndarray, np.ndarray] | None = None) -> RefineResult:
     """A query's cam_from_world from ORB matches with keyframes, or ``ok=False`` with the reason.
 
     With ``prior_cam_from_world`` (the network's pose) the keyframes nearest it are matched and only matches
@@ -203,10 +209,11 @@ def refine_pose(kf: Keyframes, gray_hw: np.ndarray, K: np.ndarray, prior_cam_fro
     similar by the global descriptor ``gem_c`` are matched with no gate. A pose near the prior that fewer than
     ``PRIOR_CONFIDENT_SHARE`` of its matches agree with stands only if retrieval finds none with more inliers,
     and one with fewer than ``RETRIEVAL_MIN_SHARE`` never.
-    ``gray_hw`` is the query at the size ``K`` describes.
+    ``gray_hw`` is the query at the size ``K`` describes; ``corners`` its :func:`detect` output where that is
+    already at hand.
     """
     w = gray_hw.shape[1]
-    uv, des = detect(gray_hw, detector)
+    uv, des = detect(gray_hw, detector) if corners is None else corners
     if len(uv) < min_inliers:
         return RefineResult(False, f"keyframes: only {len(uv)} ORB corners in the query")
     tried: set[int] = set()
@@ -221,7 +228,7 @@ def refine_pose(kf: Keyframes, gray_hw: np.ndarray, K: np.ndarray, prior_cam_fro
             r.ok, r.reason = False, f"only {r.num_inliers} of {len(quv)} matches agree"
         if r.ok:
             weak = RefineResult(True, "", r.cam_from_world, r.num_inliers, len(quv), sorted(tried), "prior")
-            if r.num_inliers >= PRIOR_CONFIDENT_SHARE * len(quv):
+            if weak.confident:
                 return weak
         else:
             reason = f"keyframes near the network's pose: {r.reason}"

@@ -218,29 +218,50 @@ class Localizer:
             res.reason = self._implausible(r, xyz)
             if res.reason:
                 res.status, res.cam_from_world = "failed", None
-        if use_kf and not self._refine_with_keyframes(res, rgb, gem_c) and res.ok:
-            t4 = time.perf_counter()
-            # the network's pose stands: it gets the LM rounds and the polish that --refine none gives it
-            valid = np.isfinite(uv).all(1) & np.isfinite(xyz).all(1)
-            pose, err, inl = refine_lm(res.cam_from_world, uv[valid], xyz[valid], r.inlier_mask[valid], K, thr)
-            res.cam_from_world, _, _ = refine_robust(pose, uv[valid], xyz[valid], inl, K, thr, errors_n=err)
-            res.time_ms_ransac += 1000 * (time.perf_counter() - t4)
+        if use_kf:
+            def polish_network_pose() -> np.ndarray:
+                # the LM rounds and the Cauchy step that --refine none gives the network's pose
+                t4 = time.perf_counter()
+                valid = np.isfinite(uv).all(1) & np.isfinite(xyz).all(1)
+                pose, err, inl = refine_lm(res.cam_from_world, uv[valid], xyz[valid], r.inlier_mask[valid], K, thr)
+                res.cam_from_world, _, _ = refine_robust(pose, uv[valid], xyz[valid], inl, K, thr, errors_n=err)
+                res.time_ms_ransac += 1000 * (time.perf_counter() - t4)
+                return res.cam_from_world
+
+            self._refine_with_keyframes(res, rgb, gem_c, polish_network_pose)
         res.time_ms = 1000 * (time.perf_counter() - t0)
         return res
 
-    def _refine_with_keyframes(self, res: LocalizationResult, rgb: np.ndarray, gem_c: np.ndarray) -> bool:
+    def _refine_with_keyframes(self, res: LocalizationResult, rgb: np.ndarray, gem_c: np.ndarray,
+                               polish_network_pose) -> bool:
         """Replace the network's pose by one from ORB matches with keyframes, or find one where it failed;
-        False where the keyframes gave no pose."""
+        False where the keyframes gave no pose (the network's pose, if any, is then polished).
+
+        The first try takes the network's RANSAC pose as it is. Where that gives no confident pose, the network's
+        pose is polished (LM and the Cauchy step, which it needs anyway should the keyframes fail) and the
+        keyframes near it are tried again: on three held-out Lund photos (5-minute model, every 4th photo held
+        out) the unpolished pose let through 135-190 gated matches of which 28-33 agreed, too few, and the
+        polished one 217-233 with 72-76.
+        """
         import cv2
 
-        from .keyframes import orb, refine_pose
+        from .keyframes import detect, orb, refine_pose
 
         t = time.perf_counter()
         if self._orb is None:
             # the keyframes' scales; 600 corners instead of 1000: 8 ms less, median 0.089 cm instead of 0.067
             self._orb = orb(levels=self.model.keyframes.orb_levels)
-        kr = refine_pose(self.model.keyframes, cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY), res.K,
-                         res.cam_from_world if res.ok else None, gem_c, detector=self._orb)
+        gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
+        corners = detect(gray, self._orb)
+        kr = refine_pose(self.model.keyframes, gray, res.K, res.cam_from_world if res.ok else None, gem_c,
+                         corners=corners)
+        polished, t_polish = False, res.time_ms_ransac
+        if res.ok and not kr.confident:
+            again = refine_pose(self.model.keyframes, gray, res.K, polish_network_pose(), None, corners=corners)
+            polished = True
+            if again.ok and (again.confident or not kr.ok or again.inliers > kr.inliers):
+                kr = again
+        t_polish = res.time_ms_ransac - t_polish  # counted as the network's, not the keyframes'
         if kr.ok:
             dist = float(np.linalg.norm(camera_center(kr.cam_from_world) - self._center))
             if dist > MAX_CENTER_DISTANCE_SCALES * self._scale:
@@ -250,7 +271,9 @@ class Localizer:
             res.refinement, res.keyframe_mode, res.keyframe_inliers = "keyframes", kr.mode, kr.inliers
         elif not res.ok:  # both failed: say why for both
             res.reason = f"{res.reason}; {kr.reason or 'keyframes: the pose is implausibly far from the scene'}"
-        res.time_ms_keyframes = 1000 * (time.perf_counter() - t)
+        res.time_ms_keyframes = 1000 * (time.perf_counter() - t) - t_polish
+        if not kr.ok and res.ok and not polished:
+            polish_network_pose()
         return kr.ok
 
     def _implausible(self, r, xyz: np.ndarray) -> str:

@@ -221,6 +221,19 @@ def test_trained_model_keeps_keyframes_and_localizes_with_them(tmp_path, kf_scen
     noise = np.random.default_rng(1).integers(0, 256, (scene.height, scene.width, 3), dtype=np.uint8)
     r = loc.localize(noise, K=scene.K)
     assert not r.ok and r.cam_from_world is None and "keyframes by descriptor" in r.reason
+    # a prior too far off for its keyframes: the network's pose is polished and its keyframes tried again
+    from sceneloc.localize import LocalizationResult
+
+    f = scene.test[1]
+    rough = LocalizationResult("q", "ok", "", _perturbed(f.cam_from_world, 1.0, 60.0), scene.width, scene.height,
+                               scene.K)
+    polished = []
+    def polish():
+        polished.append(_perturbed(f.cam_from_world, 0.04, 1.5))
+        rough.cam_from_world = polished[-1]
+        return polished[-1]
+    assert loc._refine_with_keyframes(rough, scene.load_color(f), None, polish) and len(polished) == 1
+    assert rough.keyframe_mode == "prior" and pose_error(rough.cam_from_world, f.cam_from_world)[0] < 0.01
     none = sceneloc.Localizer(model, device="cpu", refine="none")
     r = none.localize(scene.test[0].color_path)
     assert r.refinement == "" and r.time_ms_keyframes == 0
