@@ -25,6 +25,7 @@ import pycolmap
 import torch
 
 from .atomic import atomic_path
+from .blas import one_blas_thread
 from .errors import InputError
 from .pnp import solve_pose
 from .system import cpu_threads
@@ -239,6 +240,11 @@ class SiftBaseline:
 
     def localize(self, image: np.ndarray, K: np.ndarray) -> SiftResult:
         """Pose of one RGB (or grayscale) uint8 image with intrinsics K (pixel centres at +0.5, as COLMAP)."""
+        # as for sceneloc's queries (sceneloc/blas.py): 106 against 118 ms a query, 60 frames alternating
+        with one_blas_thread():
+            return self._localize(image, K)
+
+    def _localize(self, image: np.ndarray, K: np.ndarray) -> SiftResult:
         t0 = time.perf_counter()
         gray = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY) if image.ndim == 3 else image
         kps, descs = self.extractor().extract_from_uint8_array(np.ascontiguousarray(gray))

@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from .atomic import write_text_atomic
+from .blas import one_blas_thread
 from .errors import InputError
 from .geometry import (camera_center, intrinsics_matrix, invert_rigid, quat_wxyz_from_matrix, scale_intrinsics)
 from .queries import (CameraOption, Query, _query_for_file, check_intrinsics, gather_queries, model_intrinsics,
@@ -193,7 +194,8 @@ class Localizer:
                 K, source = self.intrinsics(query, w, h, exif_focal, name)
         except InputError as e:
             return LocalizationResult(name, "failed", str(e), time_ms=1000 * (time.perf_counter() - t0), bad_input=True)
-        return self._solve(rgb, K, source, name, t0)
+        with one_blas_thread():  # numpy's idle BLAS threads would spin on the cores torch needs
+            return self._solve(rgb, K, source, name, t0)
 
     def _solve(self, rgb: np.ndarray, K: np.ndarray, source: str, name: str, t0: float) -> LocalizationResult:
         from .model import predict_query

@@ -395,3 +395,20 @@ def test_export_needs_a_scene(small_model, tmp_path):
     line = _one_error_line(run_cli("export", anon, tmp_path / "c.ply"))
     assert "--scene" in line
     assert not (tmp_path / "c.ply").exists()
+
+
+def test_queries_run_numpy_and_opencv_blas_on_one_thread():
+    """Both bundled OpenBLAS copies are on one thread inside a query's context and as they were after it."""
+    import cv2  # noqa: F401
+    from threadpoolctl import threadpool_info
+
+    from sceneloc.blas import one_blas_thread
+
+    def openblas():
+        return {i["filepath"]: i["num_threads"] for i in threadpool_info() if i["internal_api"] == "openblas"}
+
+    before = openblas()
+    assert any("numpy" in p for p in before), before
+    with one_blas_thread():
+        assert set(openblas().values()) == {1}
+    assert openblas() == before
