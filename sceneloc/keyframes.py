@@ -175,8 +175,8 @@ def _matches(kf: Keyframes, ids, uv_n2: np.ndarray, des: np.ndarray, K: np.ndarr
             proj, z = project(K, cam_from_world, kxyz.astype(np.float64))
             p32 = np.where(z[:, None] > 0, proj, -1e6).astype(np.float32)
             # squared distances |q|^2 + |p|^2 - 2 q.p as one product of augmented rows, so that the only
-            # query-by-point temporaries are its result and the mask: between OpenCV's matching calls each fresh
-            # 4 MB array costs page faults, and the sum-then-subtract form took 3.5 ms a keyframe instead of 0.8
+            # query-by-point temporaries are its result and the mask: inside a query each fresh 4 MB array cost
+            # more than its arithmetic (likely page faults), and summing then subtracting took 3.5 ms a keyframe
             d2 = np.c_[q32, (q32 * q32).sum(1), np.ones(len(q32), np.float32)] @ \
                 np.c_[-2 * p32, np.ones(len(p32), np.float32), (p32 * p32).sum(1)].T
             mask = (d2 < gate_px * gate_px).view(np.uint8)
