@@ -12,6 +12,7 @@ import json
 import math
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -235,7 +236,7 @@ class Localizer:
         return res
 
     def _refine_with_keyframes(self, res: LocalizationResult, rgb: np.ndarray, gem_c: np.ndarray,
-                               polish_network_pose) -> bool:
+                               polish_network_pose: Callable[[], np.ndarray]) -> bool:
         """Replace the network's pose by one from ORB matches with keyframes, or find one where it failed;
         False where the keyframes gave no pose (the network's pose, if any, is then polished).
 
