@@ -193,10 +193,14 @@ def _solve(uv, xyz, K, width, iterations, min_inliers):
     # more. USAC rather than EPnP RANSAC: 3-point samples need a quarter of the iterations where few matches
     # agree (retrieval, up to 2000: 100 ms of EPnP on a Lund photo); 150 test frames, alternating, the same
     # medians on a 1- and a 5-minute model, the keyframe step 21.7 against 22.6 ms and 30.8 against 31.4 ms
+    # a pose that fewer than RETRIEVAL_MIN_SHARE of the matches agree with fails, near the prior or not
     from .pnp import solve_pose
 
-    return solve_pose(uv, xyz, K, threshold_px=THRESHOLD_PX * width / 640.0, iterations=iterations,
-                      min_inliers=min_inliers, flags=None)
+    r = solve_pose(uv, xyz, K, threshold_px=THRESHOLD_PX * width / 640.0, iterations=iterations,
+                   min_inliers=min_inliers, flags=None)
+    if r.ok and r.num_inliers < RETRIEVAL_MIN_SHARE * len(uv):
+        r.ok, r.reason = False, f"only {r.num_inliers} of {len(uv)} matches agree"
+    return r
 
 
 def refine_pose(kf: Keyframes, gray_hw: np.ndarray, K: np.ndarray, prior_cam_from_world: np.ndarray | None = None,
@@ -224,8 +228,6 @@ def refine_pose(kf: Keyframes, gray_hw: np.ndarray, K: np.ndarray, prior_cam_fro
         tried = set(ids.tolist())
         quv, xyz = _matches(kf, ids, uv, des, K, prior_cam_from_world, GATE_PX * w / 640.0)
         r = _solve(quv, xyz, K, w, 200, min_inliers)
-        if r.ok and r.num_inliers < RETRIEVAL_MIN_SHARE * len(quv):
-            r.ok, r.reason = False, f"only {r.num_inliers} of {len(quv)} matches agree"
         if r.ok:
             weak = RefineResult(True, "", r.cam_from_world, r.num_inliers, len(quv), sorted(tried), "prior")
             if weak.confident:
@@ -237,8 +239,6 @@ def refine_pose(kf: Keyframes, gray_hw: np.ndarray, K: np.ndarray, prior_cam_fro
         ids = ids[:RETRIEVAL_KEYFRAMES]
         quv, xyz = _matches(kf, ids, uv, des)
         r = _solve(quv, xyz, K, w, 2000, min_inliers)
-        if r.ok and r.num_inliers < RETRIEVAL_MIN_SHARE * len(quv):
-            r.ok, r.reason = False, f"only {r.num_inliers} of {len(quv)} matches agree"
         if r.ok and (weak is None or r.num_inliers > weak.inliers):
             return RefineResult(True, "", r.cam_from_world, r.num_inliers, len(quv), sorted(map(int, ids)), "retrieval")
         reason = f"{reason}; keyframes by descriptor: {r.reason}" if tried else f"keyframes by descriptor: {r.reason}"

@@ -222,23 +222,28 @@ class Localizer:
             if res.reason:
                 res.status, res.cam_from_world = "failed", None
         if use_kf:
-            def polish_network_pose() -> np.ndarray:
-                # the LM rounds and the Cauchy step that --refine none gives the network's pose
-                t4 = time.perf_counter()
-                valid = np.isfinite(uv).all(1) & np.isfinite(xyz).all(1)
-                pose, err, inl = refine_lm(res.cam_from_world, uv[valid], xyz[valid], r.inlier_mask[valid], K, thr)
-                res.cam_from_world, _, _ = refine_robust(pose, uv[valid], xyz[valid], inl, K, thr, errors_n=err)
-                res.time_ms_ransac += 1000 * (time.perf_counter() - t4)
-                return res.cam_from_world
+            polished: list[np.ndarray] = []
 
-            self._refine_with_keyframes(res, rgb, gem_c, polish_network_pose)
+            def polish_network_pose() -> np.ndarray:
+                # the LM rounds and the Cauchy step that --refine none gives the network's pose; once
+                if not polished:
+                    t4 = time.perf_counter()
+                    valid = np.isfinite(uv).all(1) & np.isfinite(xyz).all(1)
+                    pose, err, inl = refine_lm(res.cam_from_world, uv[valid], xyz[valid], r.inlier_mask[valid], K, thr)
+                    res.cam_from_world, _, _ = refine_robust(pose, uv[valid], xyz[valid], inl, K, thr, errors_n=err)
+                    res.time_ms_ransac += 1000 * (time.perf_counter() - t4)
+                    polished.append(res.cam_from_world)
+                return polished[0]
+
+            if not self._refine_with_keyframes(res, rgb, gem_c, polish_network_pose) and res.ok:
+                polish_network_pose()  # the network's pose stands
         res.time_ms = 1000 * (time.perf_counter() - t0)
         return res
 
     def _refine_with_keyframes(self, res: LocalizationResult, rgb: np.ndarray, gem_c: np.ndarray,
                                polish_network_pose: Callable[[], np.ndarray]) -> bool:
         """Replace the network's pose by one from ORB matches with keyframes, or find one where it failed;
-        False where the keyframes gave no pose (the network's pose, if any, is then polished).
+        False where the keyframes gave no pose.
 
         The first try takes the network's RANSAC pose as it is. Where that gives no confident pose, the network's
         pose is polished (LM and the Cauchy step, which it needs anyway should the keyframes fail) and the
@@ -258,10 +263,9 @@ class Localizer:
         corners = detect(gray, self._orb)
         kr = refine_pose(self.model.keyframes, gray, res.K, res.cam_from_world if res.ok else None, gem_c,
                          corners=corners)
-        polished, t_polish = False, res.time_ms_ransac
+        t_polish = res.time_ms_ransac
         if res.ok and not kr.confident:
             again = refine_pose(self.model.keyframes, gray, res.K, polish_network_pose(), None, corners=corners)
-            polished = True
             if again.ok and (again.confident or not kr.ok or again.inliers > kr.inliers):
                 kr = again
         t_polish = res.time_ms_ransac - t_polish  # counted as the network's, not the keyframes'
@@ -275,8 +279,6 @@ class Localizer:
         elif not res.ok:  # both failed: say why for both
             res.reason = f"{res.reason}; {kr.reason or 'keyframes: the pose is implausibly far from the scene'}"
         res.time_ms_keyframes = 1000 * (time.perf_counter() - t) - t_polish
-        if not kr.ok and res.ok and not polished:
-            polish_network_pose()
         return kr.ok
 
     def _implausible(self, r, xyz: np.ndarray) -> str:
