@@ -2,7 +2,7 @@
 
 For each scene: build each method from the training split (sceneloc: train a model, or reuse one from
 ``--models``; sift: features + triangulation, see ``sceneloc.baseline_sift``), localize every test frame and
-score it against the ground truth. Outputs (see data_specs/benchmark_report.md): ``report.json``,
+score it against the ground truth. Outputs (see docs/formats/benchmark_report.md): ``report.json``,
 ``report.md``, ``poses_<scene>_<method>.txt``, ``frames_<scene>_<method>.csv`` and PNG plots.
 """
 from __future__ import annotations

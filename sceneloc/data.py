@@ -1,4 +1,4 @@
-"""Reading scenes in the 7-Scenes layout (see data_specs/7scenes_layout.md).
+"""Reading scenes in the 7-Scenes layout (see docs/formats/7scenes_layout.md).
 
 A scene folder holds ``seq-XX/frame-XXXXXX.color.{png,jpg}``, optional ``.depth.png`` (uint16 mm,
 0 and 65535 invalid) and ``.pose.txt`` (4x4 world_from_cam), ``TrainSplit.txt`` / ``TestSplit.txt``

@@ -1,6 +1,6 @@
 """Pose conventions and conversions: the one place where sceneloc turns one pose form into another.
 
-Conventions (see data_specs/conventions.md):
+Conventions (see docs/formats/conventions.md):
 - ``cam_from_world`` (4x4) maps world points to camera coordinates, X_c = R X_w + t (COLMAP, OpenCV).
 - ``world_from_cam`` (4x4) is its inverse (7-Scenes ``pose.txt``).
 - Cameras are OpenCV-style: x right, y down, z forward.

@@ -3,7 +3,7 @@
 Per image: read it, find its intrinsics (:mod:`sceneloc.queries`), predict scene coordinates (network),
 RANSAC PnP + refinement (:mod:`sceneloc.pnp`), then, where the model has keyframes, ORB matches with those near
 that pose or like the image (:mod:`sceneloc.keyframes`). The output formats are described in
-data_specs/localization_output.md.
+docs/formats/localization_output.md.
 """
 from __future__ import annotations
 
@@ -91,7 +91,7 @@ class LocalizationResult:
         return None if self.cam_from_world is None else camera_center(self.cam_from_world)
 
     def to_dict(self) -> dict:
-        """The JSON form (see data_specs/localization_output.md)."""
+        """The JSON form (see docs/formats/localization_output.md)."""
         ok = self.cam_from_world is not None
         d = {"image": self.image, "status": self.status, "reason": self.reason,
              "cam_from_world": {"quat_wxyz": quat_wxyz_from_matrix(self.cam_from_world[:3, :3]).tolist(),
@@ -380,7 +380,7 @@ def add_parser(sub) -> None:
 
     p = sub.add_parser("localize", help="camera poses of photos from a trained model",
                        description="Localize images with a trained sceneloc model: scene coordinates, RANSAC PnP, "
-                                   "refinement. Output format: data_specs/localization_output.md.",
+                                   "refinement. Output format: docs/formats/localization_output.md.",
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("model", help="model file written by `sceneloc train`")
     p.add_argument("images", nargs="+", metavar="IMAGE",

@@ -1,6 +1,6 @@
 """``sceneloc map``: camera poses, intrinsics and sparse 3D points with tracks from a folder of images.
 
-Output layout (data_specs/map_folder.md): ``OUT/database.db`` (COLMAP features and matches),
+Output layout (docs/formats/map_folder.md): ``OUT/database.db`` (COLMAP features and matches),
 ``OUT/sfm/`` (COLMAP binary model), ``OUT/images_undistorted/`` (only for distortion models) and
 ``OUT/map.json``, which the trainer reads through ``load_map``. Stages that finished are reused on a re-run.
 """
@@ -405,7 +405,7 @@ def _intrinsics_arg(text: str) -> tuple[float, float, float, float]:
 def add_parser(sub) -> None:
     p = sub.add_parser("map", help="camera poses and sparse points from images (SfM with COLMAP)",
                        description="Build a map (poses, intrinsics, 3D points with tracks) from a folder of images "
-                                   "or a 7-Scenes-format scene's training split. See data_specs/map_folder.md.",
+                                   "or a 7-Scenes-format scene's training split. See docs/formats/map_folder.md.",
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("images", help="folder of images (recursive) or a 7-Scenes-format scene")
     p.add_argument("out", help="output map folder (re-running reuses its database)")

@@ -2,7 +2,7 @@
 
 A frame that a method failed to localize has an infinite error: it counts in ``frames``, never within a
 threshold, and pushes medians up (a median of more than half failures is infinite). Infinite values are
-written to JSON as ``null`` (see data_specs/benchmark_report.md).
+written to JSON as ``null`` (see docs/formats/benchmark_report.md).
 """
 from __future__ import annotations
 

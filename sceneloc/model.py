@@ -1,4 +1,4 @@
-"""The scene coordinate regressor and its model file (see data_specs/model_file.md).
+"""The scene coordinate regressor and its model file (see docs/formats/model_file.md).
 
 The network is an encoder (image -> features at stride 8) and a head (features -> XYZ), so that a frozen
 pretrained encoder can replace the per-scene one and only the head is trained (fast mapping). The head
