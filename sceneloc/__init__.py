@@ -10,12 +10,12 @@ import importlib
 __version__ = "0.1.0"
 
 _LAZY = {
-    "map_images": "sceneloc.mapping", "MapResult": "sceneloc.mapping", "load_map": "sceneloc.mapping",
-    "MapData": "sceneloc.mapping",
-    "train": "sceneloc.training", "TrainResult": "sceneloc.training",
-    "Localizer": "sceneloc.localize", "LocalizationResult": "sceneloc.localize",
-    "run_benchmark": "sceneloc.benchmark",
-    "synth_scene": "sceneloc.synth", "load_scene": "sceneloc.data",
+    "map_images": "sceneloc.mapping.build", "MapResult": "sceneloc.mapping.build", "load_map": "sceneloc.mapping.build",
+    "MapData": "sceneloc.mapping.build",
+    "train": "sceneloc.training.trainer", "TrainResult": "sceneloc.training.trainer",
+    "Localizer": "sceneloc.localization.localizer", "LocalizationResult": "sceneloc.localization.localizer",
+    "run_benchmark": "sceneloc.benchmark.run",
+    "synth_scene": "sceneloc.scenes.synthetic", "load_scene": "sceneloc.scenes.sevenscenes",
 }
 
 

@@ -20,7 +20,7 @@ def stairs_sample() -> Path:
 @pytest.fixture(scope="session")
 def tiny_scene(tmp_path_factory) -> Path:
     """A tiny synthetic scene (160x120, 2 train + 1 test sequences of 30 frames), rendered once."""
-    from sceneloc.synth import synth_scene
+    from sceneloc.scenes.synthetic import synth_scene
 
     return synth_scene(tmp_path_factory.mktemp("synth") / "room", frames=30, train_seqs=2, test_seqs=1,
                        width=160, height=120, seed=3, progress=False)

@@ -1,0 +1,134 @@
+"""sceneloc on real photos without ground truth: held-out images of a photo set, scored against SfM.
+
+1. Structure from motion of all images (pycolmap, global mapper): the reference poses ("pseudo ground truth").
+2. A second map of the training images only (every image but each ``--test-every``-th): what sceneloc and
+   the SIFT baseline are built from. The test images never enter it.
+3. The reference poses of the test images are moved into the training map's frame by the sim3 that maps
+   the shared training cameras' centres (pycolmap.estimate_sim3d).
+4. Each encoder trains for ``--minutes`` on the training map (SfM points as targets, tracks for the
+   multi-view loss); sceneloc (with its keyframes, triangulated from the training poses, and with the network
+   alone) and the SIFT baseline localize the test images (undistorted, reference K).
+
+SfM has no metric scale, so translation errors are given relative to the spread of the training cameras
+(the RMS distance of their centres to their mean); rotation errors are in degrees.
+
+    python benchmarks/bench_real.py ../shared/data/lund --minutes 5 --encoder finetune scratch --out runs/bench_lund
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+
+from sceneloc.benchmark.sift import SiftBaseline
+from sceneloc.scenes.sevenscenes import read_color
+from sceneloc.geometry import camera_center, pose_error
+from sceneloc.localization.localizer import Localizer
+from sceneloc.mapping.build import load_map, map_images
+from sceneloc.benchmark.metrics import json_safe
+from sceneloc.training.trainer import train
+
+IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
+
+
+def reference_in_train_frame(full, part) -> tuple[dict[str, np.ndarray], float]:
+    """Every registered image of map ``full`` as cam_from_world in the frame of map ``part`` (sim3 on shared
+    cameras), and the RMS distance of the shared camera centres after the alignment."""
+    reg_full = {im.name: im for im in full.images if im.registered}
+    reg_part = {im.name: im for im in part.images if im.registered}
+    shared = sorted(set(reg_full) & set(reg_part))
+    if len(shared) < 3:
+        raise SystemExit(f"only {len(shared)} images are registered in both maps; cannot align them")
+    src = np.array([camera_center(reg_full[n].cam_from_world) for n in shared])
+    tgt = np.array([camera_center(reg_part[n].cam_from_world) for n in shared])
+    part_from_full = pycolmap.estimate_sim3d(src, tgt)
+    s, R, t = part_from_full.scale, part_from_full.rotation.matrix(), part_from_full.translation
+    out = {}
+    for name, im in reg_full.items():
+        c = s * R @ camera_center(im.cam_from_world) + t
+        rot = im.cam_from_world[:3, :3] @ R.T  # cam_from_part = cam_from_full . full_from_part (rotation part)
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = rot, -rot @ c
+        out[name] = T
+    resid = np.linalg.norm((s * (R @ src.T).T + t) - tgt, axis=1)
+    return out, float(np.sqrt(np.mean(resid ** 2)))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("images", help="folder of photos of one place")
+    ap.add_argument("--test-every", type=int, default=5, help="every k-th image (sorted by name) is held out")
+    ap.add_argument("--minutes", type=float, default=5.0)
+    ap.add_argument("--encoder", nargs="+", default=["finetune", "scratch"])
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--out", default="runs/bench_real")
+    args = ap.parse_args()
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    names = sorted(p.name for p in Path(args.images).iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+    test = names[:: args.test_every]
+    train_names = [n for n in names if n not in test]
+    train_dir = out / "train_images"
+    train_dir.mkdir(exist_ok=True)
+    for n in train_names:
+        link = train_dir / n
+        if not link.exists():
+            os.symlink(Path(args.images, n).resolve(), link)
+    t0 = time.time()
+    if not (out / "map_all" / "map.json").exists():
+        map_images(args.images, out / "map_all", mapper="global")
+    if not (out / "map_train" / "map.json").exists():
+        map_images(train_dir, out / "map_train", mapper="global")
+    map_s = time.time() - t0
+    full, part = load_map(out / "map_all"), load_map(out / "map_train")
+    ref, alignment_rms = reference_in_train_frame(full, part)
+    centres = np.array([camera_center(im.cam_from_world) for im in part.images if im.registered])
+    spread = float(np.sqrt(np.mean(np.sum((centres - centres.mean(0)) ** 2, 1))))
+    full_by_name = {im.name: im for im in full.images}
+    queries = [(n, full_by_name[n]) for n in test if n in full_by_name and full_by_name[n].registered]
+    print(f"{len(names)} images: {len(train_names)} train, {len(test)} test ({len(queries)} with a reference pose); "
+          f"maps in {map_s:.0f} s; alignment RMS {alignment_rms / spread:.2%} of the camera spread", flush=True)
+
+    def score(poses: list[np.ndarray | None]) -> dict:
+        errs = [pose_error(p, ref[n]) if p is not None else (np.inf, np.inf) for p, (n, _) in zip(poses, queries)]
+        t_rel = np.array([e[0] / spread for e in errs])
+        r_deg = np.degrees([e[1] for e in errs])
+        return {"localized": int(sum(p is not None for p in poses)), "test": len(queries),
+                "t_rel_per_image": t_rel.round(4).tolist(), "r_deg_per_image": r_deg.round(3).tolist(),
+                "median_t_rel": float(np.median(t_rel)), "median_r_deg": float(np.median(r_deg))}
+
+    rows = {}
+    for enc in args.encoder:
+        model = out / f"model_{enc}_{args.minutes:g}min.pt"
+        r = train(out / "map_train", model, minutes=args.minutes, encoder=enc, device="cpu", threads=args.threads)
+        for refine in ("auto", "none"):  # with the keyframes (where the model has them) and the network alone
+            loc = Localizer(model, device="cpu", refine=refine)
+            poses = [loc.localize(im.path, K=im.K).cam_from_world for _, im in queries]
+            key = f"sceneloc {enc}" + (", network alone" if refine == "none" else
+                                       ", keyframes" if loc.refine == "keyframes" else "")
+            rows[key] = {"iterations": r.iterations, **score(poses)}
+            print(key, rows[key], flush=True)
+    sift = SiftBaseline(out / "map_train")
+    poses = []
+    for _, im in queries:
+        res = sift.localize(read_color(im.path), im.K)
+        poses.append(res.cam_from_world if res.status == "ok" else None)
+    rows["sift"] = score(poses)
+    print("sift", rows["sift"], flush=True)
+    (out / "bench_real.json").write_text(json.dumps(json_safe(
+        {"images": args.images, "train": train_names, "test": [n for n, _ in queries], "minutes": args.minutes,
+         "camera_spread": spread, "alignment_rms_rel": alignment_rms / spread, "rows": rows}), indent=2))
+    lines = ["| method | localized | median t (% of camera spread) | median r (deg) |", "|---|---|---|---|"]
+    for k, v in rows.items():
+        lines.append(f"| {k} | {v['localized']}/{v['test']} | {100 * v['median_t_rel']:.1f} | {v['median_r_deg']:.2f} |")
+    (out / "bench_real.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,1 @@
+"""The benchmark stage: sceneloc and the SIFT baseline on the same frames, metrics, plots, report."""

@@ -1,0 +1,218 @@
+"""The benchmark's two methods, built and queried the same way: sceneloc (train, localize) and sift.
+
+With two or more cores, the sift map can be built in a separate process on one core while sceneloc trains
+on the others (``SiftBuild``): sceneloc trains with one thread per core it has, and the sift map does not
+wait for it. Queries always run alone, so their times are not shared with other work.
+"""
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from sceneloc.scenes.sevenscenes import Scene, load_scene
+from sceneloc.errors import InputError
+from sceneloc.runtime import pinned, split_cores
+
+
+@dataclass
+class MethodRun:
+    """Per-frame outcome of one method on one scene (test frames in scene order)."""
+
+    method: str
+    cam_from_world: list[np.ndarray | None] = field(default_factory=list)  # None = failed
+    query_ms: list[float] = field(default_factory=list)
+    build_s: float | None = None
+    map_bytes: int | None = None
+    notes: list[str] = field(default_factory=list)
+
+
+# --- the two methods -------------------------------------------------------------------------------
+
+def _localize_all(scene: Scene, run: MethodRun, localize_fn, progress: bool) -> None:
+    """Localize every test frame; the time counted is the method's call (image decoding excluded)."""
+    for frame in tqdm(scene.test, desc=f"benchmark: {scene.name} {run.method}", unit="frame", disable=not progress):
+        image = scene.load_color(frame)
+        t0 = time.perf_counter()
+        status, cam_from_world = localize_fn(image)
+        run.query_ms.append(1000 * (time.perf_counter() - t0))
+        ok = status == "ok" and cam_from_world is not None and np.all(np.isfinite(cam_from_world))
+        run.cam_from_world.append(np.asarray(cam_from_world, np.float64) if ok else None)
+
+
+def run_sceneloc(scene: Scene, train_source: Path, model_path: Path, reuse: bool, minutes: float | None,
+                 iterations: int | None, device: str, progress: bool, extra_build_s: float = 0.0,
+                 threads: int | None = None, before_queries=None, precision: str = "auto",
+                 refine: str = "auto") -> MethodRun:
+    """Train (or reuse) a model, then localize every test frame. ``before_queries()`` runs between the two."""
+    from sceneloc.localization.localizer import Localizer
+
+    run = MethodRun("sceneloc")
+    if reuse:
+        training = _model_meta(model_path).get("training") or {}
+        secs = training.get("seconds")
+        if isinstance(secs, (int, float)):
+            run.build_s = float(secs) + extra_build_s
+            run.notes.append(f"model reused from {model_path}; build time = the training time its file records")
+        else:
+            run.build_s = None
+            run.notes.append(f"model reused from {model_path}; its file records no training time")
+    else:
+        from sceneloc.training.trainer import train
+
+        t0 = time.perf_counter()
+        train(train_source, model_path, minutes=minutes, iterations=iterations, device=device, progress=progress,
+              threads=threads)
+        run.build_s = time.perf_counter() - t0 + extra_build_s
+    run.map_bytes = model_path.stat().st_size
+    if before_queries is not None:
+        before_queries()
+    localizer = Localizer(model_path, device=device, precision=precision, refine=refine)
+    run.notes.append(f"queries with the encoder in {localizer.precision}")
+    if localizer.refine == "keyframes":
+        how = "lifted with depth maps" if localizer.model.keyframes.lift == "depth" else "triangulated from the training poses"
+        run.notes.append(f"poses refined with ORB matches against the model's keyframes ({how})")
+    else:
+        run.notes.append("poses from the network alone (no keyframe refinement)")
+
+    def fn(image):
+        r = localizer.localize(image, K=scene.K)
+        return r.status, r.cam_from_world
+
+    _localize_all(scene, run, fn, progress)
+    return run
+
+
+def _model_meta(path: Path) -> dict:
+    try:
+        from sceneloc.network.model import describe_model
+
+        return describe_model(path)
+    except Exception:  # noqa: BLE001 - metadata is optional here
+        return {}
+
+
+def sift_map_options(scene: Scene) -> dict:
+    """The sift baseline's ``map_images`` options for a scene (its queries then use the same first octave).
+
+    From 640x480 up, SIFT starts at each image's own size (first octave 0, hloc's setting) instead of COLMAP's
+    2x upsampled start. On the default synthetic room (600 training and 300 test frames at 640x480, 2 cores,
+    2026-12-17) the baseline then localized 300 of 300 test frames (all within 2 cm / 2 deg, median 0.08 cm)
+    where COLMAP's default localized 294 (98.0%, median 0.03 cm), and built its map in 196 s instead of 691
+    and answered in 323 ms instead of 1112. Smaller images keep the upsampled octave: at 160x120 the first
+    octave 0 left so few features that 3 of 16 test frames localized. 8 nearby cameras are matched per image
+    (``sceneloc map`` uses 15): with 15 the same accuracy took 266 s.
+    """
+    return {"first_octave": 0 if scene.width * scene.height >= 640 * 480 else -1, "pose_neighbours": 8}
+
+
+def run_sift(scene: Scene, map_dir: Path, prebuilt: bool, progress: bool, extra_build_s: float = 0.0) -> MethodRun:
+    """``prebuilt``: map_dir already holds a map (``--poses sfm``, or built by ``SiftBuild``); its build time
+    is then ``extra_build_s`` plus loading it."""
+    from sceneloc.benchmark.sift import SiftBaseline
+
+    run = MethodRun("sift")
+    t0 = time.perf_counter()
+    baseline = SiftBaseline(map_dir) if prebuilt else SiftBaseline.build(scene, map_dir, progress=progress,
+                                                                         map_options=sift_map_options(scene))[0]
+    run.build_s = time.perf_counter() - t0 + extra_build_s
+    run.map_bytes = baseline.query_bytes()  # what a query needs, not the whole database (all keypoints)
+
+    def fn(image):
+        r = baseline.localize(image, scene.K)
+        return r.status, r.cam_from_world
+
+    _localize_all(scene, run, fn, progress)
+    return run
+
+
+def sfm_map(scene: Scene, map_dir: Path, mapper: str, progress: bool) -> tuple[float, dict | None]:
+    """SfM of the training images aligned by sim3 to their ground-truth centres; returns (seconds, alignment)."""
+    from sceneloc.mapping.build import map_images
+
+    t0 = time.perf_counter()
+    result = map_images(scene.root, map_dir, align_to=scene.root, mapper=mapper, progress=progress)
+    return time.perf_counter() - t0, result.alignment
+
+
+
+
+def _build_sift_child(scene_root: str, map_dir: str, cores: set[int], conn) -> None:
+    """Child process: build the sift map on ``cores`` and send back its build seconds (or an error)."""
+    try:
+        os.sched_setaffinity(0, cores)  # pycolmap then uses as many threads as cores here (cpu_threads)
+        from sceneloc.benchmark.sift import SiftBaseline
+
+        scene = load_scene(scene_root)
+        conn.send(("ok", SiftBaseline.build(scene, map_dir, progress=False, map_options=sift_map_options(scene))[1]))
+    except BaseException as e:  # noqa: BLE001 - reported by the parent, with the file the message names
+        conn.send(("error", f"{type(e).__name__}: {e}" if not isinstance(e, InputError) else str(e)))
+    finally:
+        conn.close()
+
+
+class SiftBuild:
+    """Builds a scene's sift map in a separate process on the last core while the caller works on the others.
+
+    Use as a context manager around the caller's work: the caller runs pinned to the other cores until
+    ``wait()``, which returns the build seconds and gives the caller all its cores back.
+    ``SiftBuild.possible()`` says whether there are cores to split.
+    """
+
+    def __init__(self, scene: Scene, map_dir: Path):
+        self.scene, self.map_dir = scene, Path(map_dir)
+        self.cores = split_cores()
+        self.process = None
+        self.build_s: float | None = None
+        self._pin = None
+
+    @staticmethod
+    def possible() -> bool:
+        return split_cores() is not None
+
+    @property
+    def main_threads(self) -> int:
+        """Threads for the caller's work while the build runs: one per core it keeps."""
+        return len(self.cores[0])
+
+    def __enter__(self) -> "SiftBuild":
+        main, side = self.cores
+        ctx = mp.get_context("spawn")  # no fork of a process holding torch threads
+        self._conn, child = ctx.Pipe(duplex=False)
+        self.process = ctx.Process(target=_build_sift_child, args=(str(self.scene.root), str(self.map_dir), side, child),
+                                   daemon=True)
+        self.process.start()
+        child.close()
+        self._pin = pinned(main)
+        self._pin.__enter__()
+        return self
+
+    def _unpin(self) -> None:
+        if self._pin is not None:
+            self._pin.__exit__(None, None, None)
+            self._pin = None
+
+    def __exit__(self, *exc) -> None:
+        self._unpin()
+        if self.process is not None and self.process.is_alive():
+            self.process.terminate()  # only when the caller failed before waiting
+            self.process.join()
+
+    def wait(self) -> float:
+        """Build seconds, once the child is done; a failed build raises InputError with its message."""
+        if self.build_s is None:
+            try:
+                status, value = self._conn.recv()
+            except EOFError:
+                status, value = "error", "the build process ended without a result"
+            self.process.join()
+            self._unpin()
+            if status != "ok":
+                raise InputError(f"{self.map_dir}: building the sift map failed: {value}")
+            self.build_s = float(value)
+        return self.build_s

@@ -1,0 +1,383 @@
+"""``sceneloc benchmark``: sceneloc and the classic SIFT pipeline on the same scenes, scored the same way.
+
+For each scene: build each method from the training split (sceneloc: train a model, or reuse one from
+``--models``; sift: features + triangulation, see ``sceneloc.baseline_sift``), localize every test frame and
+score it against the ground truth. Outputs (see docs/formats/benchmark_report.md): ``report.json``,
+``report.md``, ``poses_<scene>_<method>.txt``, ``frames_<scene>_<method>.csv`` and PNG plots.
+"""
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import math
+import os
+import platform
+import shutil
+import time
+from pathlib import Path
+
+import numpy as np
+
+from sceneloc.files import write_text_atomic
+from sceneloc.scenes.sevenscenes import Scene, list_scenes, load_scene
+from sceneloc.errors import InputError
+from sceneloc.geometry import camera_center, quat_wxyz_from_matrix
+from sceneloc.benchmark.methods import MethodRun, SiftBuild, run_sceneloc, run_sift, sfm_map, sift_map_options
+from sceneloc.benchmark.metrics import BUCKETS, average, frame_errors, json_safe, summarize
+from sceneloc.runtime import cpu_threads
+
+METHODS = ("sceneloc", "sift")
+METHOD_COLOURS = {"sceneloc": (200, 90, 20), "sift": (30, 120, 230)}  # BGR: blue, orange; fixed across plots
+REPORT_VERSION = 1
+
+
+# --- small helpers ---------------------------------------------------------------------------------
+
+
+def frame_file_name(scene: Scene, frame) -> str:
+    """A frame's name in result files: its colour image's path relative to the scene (the field's habit)."""
+    return frame.color_path.relative_to(scene.root).as_posix()
+
+
+def format_pose_line(name: str, cam_from_world: np.ndarray) -> str:
+    """``name qw qx qy qz tx ty tz`` (world-to-camera), as ACE and hloc write results."""
+    q = quat_wxyz_from_matrix(cam_from_world[:3, :3])
+    t = cam_from_world[:3, 3]
+    return f"{name} " + " ".join(f"{v:.9g}" for v in (*q, *t))
+
+
+def environment(device: str) -> dict:
+    import cv2
+    import kornia
+    import pycolmap
+    import torch
+
+    from sceneloc import __version__
+    from sceneloc.network.model import cpu_has_fast_bf16, pick_device
+
+    cpu = platform.processor()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    dev = pick_device(device)
+    return {
+        "sceneloc": __version__, "python": platform.python_version(), "platform": platform.platform(),
+        "torch": torch.__version__, "pycolmap": pycolmap.__version__, "opencv": cv2.__version__,
+        "kornia": kornia.__version__, "numpy": np.__version__, "device": str(dev),
+        "gpu": torch.cuda.get_device_name(0) if dev.type == "cuda" else None,
+        "torch_threads": torch.get_num_threads(), "cpu_count": os.cpu_count(), "cpu": cpu,
+        # training speed differs ~6x between CPUs with and without native bf16 (README, "Speed and hardware")
+        "cpu_fast_bf16": cpu_has_fast_bf16(),
+    }
+
+
+# --- outputs ---------------------------------------------------------------------------------------
+
+def write_method_files(out: Path, scene: Scene, run: MethodRun, t_m: np.ndarray, r_deg: np.ndarray) -> None:
+    lines = [format_pose_line(frame_file_name(scene, f), T)
+             for f, T in zip(scene.test, run.cam_from_world) if T is not None]
+    write_text_atomic(out / f"poses_{scene.name}_{run.method}.txt", "".join(line + "\n" for line in lines))
+    rows = ["name,status,t_err_m,r_err_deg,query_ms"]
+    for f, T, t, r, ms in zip(scene.test, run.cam_from_world, t_m, r_deg, run.query_ms):
+        ok = T is not None
+        rows.append(f"{frame_file_name(scene, f)},{'ok' if ok else 'failed'},"
+                    f"{t:.6g},{r:.6g},{ms:.2f}" if ok else f"{frame_file_name(scene, f)},failed,inf,inf,{ms:.2f}")
+    write_text_atomic(out / f"frames_{scene.name}_{run.method}.csv", "\n".join(rows) + "\n")
+
+
+def write_plots(out: Path, scene: Scene, runs: list[MethodRun], errors: dict[str, tuple[np.ndarray, np.ndarray]]) -> list[str]:
+    from sceneloc.benchmark.plots import cumulative_plot, horizontal_axes, top_view, write_png
+
+    written = []
+    t_cm = {m: e[0] * 100 for m, e in errors.items()}
+    r_deg = {m: e[1] for m, e in errors.items()}
+    for kind, errs, label, xmax in (("translation", t_cm, "translation error (cm)", 20.0),
+                                    ("rotation", r_deg, "rotation error (deg)", 10.0)):
+        name = f"cdf_{kind}_{scene.name}.png"
+        write_png(out / name, cumulative_plot(errs, xmax, label, f"{scene.name}: {kind} error, cumulative",
+                                              colours=METHOD_COLOURS))
+        written.append(name)
+    gt = np.array([camera_center(f.cam_from_world) for f in scene.test])
+    a, b = horizontal_axes(np.array([camera_center(f.cam_from_world) for f in scene.train + scene.test]))
+    est = {}
+    for run in runs:
+        est[run.method] = np.array([camera_center(T)[[a, b]] if T is not None else [np.nan, np.nan]
+                                    for T in run.cam_from_world]).reshape(-1, 2)
+    name = f"topview_{scene.name}.png"
+    write_png(out / name, top_view(gt[:, [a, b]], est, f"{scene.name}: test camera centres, top view",
+                                   axes_names=("xyz"[a], "xyz"[b]), colours=METHOD_COLOURS))
+    written.append(name)
+    return written
+
+
+def _cell(v, scale: float = 1.0, digits: int = 1) -> str:
+    if v is None:
+        return "n/a"
+    if isinstance(v, float) and math.isinf(v):
+        return "inf"
+    return f"{v * scale:.{digits}f}"
+
+
+def report_markdown(report: dict) -> str:
+    cfg = report["config"]
+    lines = ["# sceneloc benchmark", "",
+             f"Data: `{cfg['data']}`; training poses: {cfg['poses']}"
+             + (f" ({cfg['sfm_mapper']} SfM, sim3-aligned to the ground truth)" if cfg["poses"] == "sfm" else "")
+             + (f"; sceneloc budget: {cfg['minutes']} min" + (f" / {cfg['iterations']} iterations"
+                                                              if cfg.get("iterations") else "")
+                if "sceneloc" in cfg["methods"] else "")
+             + f"; device: {report['environment']['device']}.", "",
+             "Accuracy = % of test frames within both thresholds; failures count as failures (infinite error). "
+             "Median errors over all test frames (inf when more than half failed). Query time per frame; "
+             "build = training (sceneloc) or feature extraction + triangulation + vocabulary (sift); "
+             "map = bytes needed at query time.", "",
+             "| scene | method | frames | localized | 2cm/2° | 5cm/5° | 10cm/10° | median t (cm) | median r (°) "
+             "| query ms (median) | query ms (p90) | build (s) | map (MB) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+
+    def row(scene: str, method: str, e: dict) -> str:
+        return (f"| {scene} | {method} | {_cell(e['frames'], digits=0)} | {_cell(e['localized'], digits=0)} | "
+                + " | ".join(_cell(e[b[2]], 100) for b in BUCKETS)
+                + f" | {_cell(e['median_t_m'], 100, 2)} | {_cell(e['median_r_deg'], 1, 2)} | "
+                f"{_cell(e['query_ms_median'])} | {_cell(e['query_ms_p90'])} | {_cell(e['build_s'])} | "
+                f"{_cell(e['map_bytes'], 1e-6, 2)} |")
+
+    for scene, by_method in report["scenes"].items():
+        for method, e in by_method.items():
+            lines.append(row(scene, method, e))
+    for method, e in report["average"].items():
+        n = len(report["scenes"])
+        lines.append(row(f"**average ({n} scene{'s' if n != 1 else ''})**", method, e))
+    if report.get("notes"):
+        lines += ["", "Notes:"] + [f"- {n}" for n in report["notes"]]
+    env = report["environment"]
+    t = report.get("timings_s") or {}
+    if t:
+        lines += ["", "Wall-clock time (s): " + ", ".join(f"{k} {v:.0f}" for k, v in t.items())]
+    lines += ["", "Environment: " + ", ".join(f"{k} {v}" for k, v in env.items() if v is not None), "",
+              "Plots: " + ", ".join(f"[{p}]({p})" for p in report.get("plots", [])), ""]
+    return "\n".join(lines)
+
+
+# --- orchestration ---------------------------------------------------------------------------------
+
+def prepare_synthetic(out: Path, frames: int, width: int, height: int, seed: int, progress: bool) -> Path:
+    """The default synthetic scene in OUT/synthetic, rendered once and reused while its parameters match."""
+    from sceneloc.scenes.synthetic import is_rendered, synth_scene
+
+    folder = out / "synthetic"
+    if is_rendered(folder, seed=seed, frames_per_sequence=frames, train_sequences=2, test_sequences=1, width=width,
+                   height=height):
+        return folder
+    return synth_scene(folder, frames=frames, train_seqs=2, test_seqs=1, width=width, height=height, seed=seed,
+                       overwrite=True, progress=progress)
+
+
+def select_scenes(data: Path, names: list[str] | None) -> list[Path]:
+    paths = list_scenes(data)
+    if not names:
+        return paths
+    by_name = {p.name: p for p in paths}
+    missing = [n for n in names if n not in by_name]
+    if missing:
+        raise InputError(f"{data}: no scene named {', '.join(missing)} (available: {', '.join(by_name)})")
+    return [by_name[n] for n in names]
+
+
+# Side by side on 2 cores, sceneloc trains on one: on a CPU without native bf16 that gave 57.3% within
+# 5 cm / 5 deg after 10 minutes against 83.3% on both cores, and the run was no shorter, since the sift map
+# took 23.5 minutes on its core. With 4 or more cores sceneloc keeps most of them.
+PARALLEL_MIN_CORES = 4
+
+
+def run_benchmark(data: str | Path | None = None, out: str | Path = "runs/benchmark", scenes: list[str] | None = None,
+                  methods: tuple[str, ...] = METHODS, minutes: float | None = 10.0, iterations: int | None = None,
+                  poses: str = "gt", models: str | Path | None = None, device: str = "auto", sfm_mapper: str = "incremental",
+                  synthetic: bool = False, frames: int = 300, width: int = 640, height: int = 480, seed: int = 0,
+                  progress: bool = True, parallel: bool | None = None, precision: str = "auto",
+                  refine: str = "auto") -> dict:
+    """Run the benchmark and write its outputs into ``out``; returns the report (as in report.json).
+
+    ``data`` is a dataset root or one scene; None (or ``synthetic=True``) renders the default synthetic scene.
+    ``poses="sfm"`` trains both methods on an SfM map of the training images (``sfm_mapper``: incremental or
+    global; no ground-truth poses used for building), aligned by sim3 to the ground-truth camera centres so
+    that scores are comparable. ``parallel``: build the sift map on one core while sceneloc trains on the
+    others (``sceneloc.benchmark_methods.SiftBuild``); False runs them one after the other, each with all
+    cores; None (auto) runs them side by side only with at least ``PARALLEL_MIN_CORES`` cores.
+    ``precision`` is sceneloc's query encoder (``Localizer``: auto, int8 or fp32), ``refine`` its last step
+    (``Localizer``: auto, keyframes or none).
+    """
+    if parallel is None:
+        parallel = cpu_threads() >= PARALLEL_MIN_CORES
+    methods = tuple(methods)
+    unknown = [m for m in methods if m not in METHODS]
+    if unknown or not methods:
+        raise InputError(f"--methods: unknown method {', '.join(unknown) or '(none)'} (choose from {', '.join(METHODS)})")
+    if poses not in ("gt", "sfm"):
+        raise InputError(f"--poses must be gt or sfm, not {poses!r}")
+    if minutes is None and iterations is None and "sceneloc" in methods and models is None:
+        raise InputError("benchmark: give --minutes or --iterations for training sceneloc")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    t_start = time.perf_counter()
+    timings: dict[str, float] = {}
+    if synthetic or data is None:
+        data = prepare_synthetic(out, frames, width, height, seed, progress)
+        timings["synthetic_scene"] = time.perf_counter() - t_start
+    data = Path(data)
+    scene_paths = select_scenes(data, scenes)
+    models = Path(models) if models is not None else None
+    if models is not None and not models.is_dir():
+        raise InputError(f"{models}: --models must be a folder of <scene>.pt files")
+    work = out / "work"
+    env = environment(device)
+    report: dict = {"version": REPORT_VERSION, "config": {
+        "data": str(data), "scenes": [p.name for p in scene_paths], "methods": list(methods), "poses": poses,
+        "minutes": minutes, "iterations": iterations, "models": str(models) if models else None, "device": device,
+        "precision": precision, "refine": refine,
+        "sfm_mapper": sfm_mapper if poses == "sfm" else None, "sift_map": {}},
+        "scenes": {}, "average": {}, "environment": env, "notes": [], "plots": [], "timings_s": timings}
+    parallel_used = False
+    for path in scene_paths:
+        t_scene = time.perf_counter()
+        scene = load_scene(path)
+        if not scene.test:
+            raise InputError(f"{path}: no test frames (TestSplit.txt missing)")
+        if not scene.train and (models is None or "sift" in methods):
+            raise InputError(f"{path}: no training frames (TrainSplit.txt missing)")
+        scene_work = work / scene.name
+        scene_work.mkdir(parents=True, exist_ok=True)
+        sfm_s = 0.0
+        train_source: Path = scene.root
+        sfm_dir = scene_work / "sfm_map"
+        if poses == "sfm":
+            shutil.rmtree(sfm_dir, ignore_errors=True)
+            sfm_s, alignment = sfm_map(scene, sfm_dir, sfm_mapper, progress)
+            train_source = sfm_dir
+            err = (alignment or {}).get("center_error_m", {})
+            report["notes"].append(
+                f"{scene.name}: SfM ({sfm_mapper}) of the training images took {sfm_s:.1f} s (included in both "
+                f"methods' build time); after the sim3 alignment its training camera centres are "
+                f"{100 * err.get('median', float('nan')):.2f} cm (median) / {100 * err.get('max', float('nan')):.2f} cm "
+                "(max) from the ground truth")
+        reuse_path = models / f"{scene.name}.pt" if models is not None else None
+        trains = "sceneloc" in methods and not (reuse_path is not None and reuse_path.exists())
+        sift_dir = scene_work / "sift_map"
+        if "sift" in methods and poses == "gt":
+            shutil.rmtree(sift_dir, ignore_errors=True)  # a fresh build, so its time is measured
+            report["config"]["sift_map"][scene.name] = sift_map_options(scene)
+        # the sift map builds on one core while sceneloc trains on the others (queries still run alone)
+        side = SiftBuild(scene, sift_dir) if (parallel and trains and "sift" in methods and poses == "gt"
+                                              and SiftBuild.possible()) else None
+        parallel_used = parallel_used or side is not None
+        runs: list[MethodRun] = []
+        with side or contextlib.nullcontext():
+            for method in methods:
+                if method == "sceneloc" and not trains:
+                    run = run_sceneloc(scene, train_source, reuse_path, True, minutes, iterations, device, progress,
+                                       precision=precision, refine=refine)
+                elif method == "sceneloc":
+                    (out / "models").mkdir(exist_ok=True)
+                    run = run_sceneloc(scene, train_source, out / "models" / f"{scene.name}.pt", False, minutes,
+                                       iterations, device, progress, extra_build_s=sfm_s,
+                                       threads=side.main_threads if side else None,
+                                       before_queries=side.wait if side else None, precision=precision,
+                                       refine=refine)
+                    if side:
+                        run.notes.append(f"trained with {side.main_threads} thread(s) while the sift map was built "
+                                         "on the remaining core")
+                elif poses == "sfm":
+                    run = run_sift(scene, sfm_dir, True, progress, extra_build_s=sfm_s)
+                elif side:
+                    run = run_sift(scene, sift_dir, True, progress, extra_build_s=side.wait())
+                    run.notes.append("map built on one core while sceneloc trained on the other(s); build time "
+                                     "includes loading the map")
+                else:
+                    run = run_sift(scene, sift_dir, False, progress)
+                report["notes"] += [f"{scene.name} {method}: {n}" for n in run.notes]
+                runs.append(run)
+        errors = {}
+        report["scenes"][scene.name] = {}
+        gt = [f.cam_from_world for f in scene.test]
+        for run in runs:
+            t_m, r_deg = frame_errors(run.cam_from_world, gt)
+            errors[run.method] = (t_m, r_deg)
+            report["scenes"][scene.name][run.method] = summarize(t_m, r_deg, run.query_ms, run.build_s, run.map_bytes)
+            write_method_files(out, scene, run, t_m, r_deg)
+        report["plots"] += write_plots(out, scene, runs, errors)
+        timings[scene.name] = time.perf_counter() - t_scene
+    for method in methods:
+        report["average"][method] = average([report["scenes"][s][method] for s in report["scenes"]])
+    timings["total"] = time.perf_counter() - t_start
+    import torch
+
+    env["torch_threads"] = torch.get_num_threads()  # as the queries ran (training may have set it)
+    env["parallel_build"] = parallel_used
+    safe = json_safe(report)
+    write_text_atomic(out / "report.json", json.dumps(safe, indent=2) + "\n")
+    write_text_atomic(out / "report.md", report_markdown(report))
+    return safe
+
+
+# --- CLI -------------------------------------------------------------------------------------------
+
+def add_parser(sub) -> None:
+    from sceneloc.cli.main import add_device_argument
+
+    p = sub.add_parser("benchmark", help="score sceneloc and a SIFT baseline on 7-Scenes-format scenes",
+                       description="Train/map each method on the training split of every scene, localize every test "
+                                   "frame and score against the ground truth. With no DATA (or --synthetic) it "
+                                   "renders the default synthetic scene into OUT/synthetic first.",
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("data", nargs="?", default=None, help="dataset root (several scene folders) or one scene folder")
+    p.add_argument("--synthetic", action="store_true", help="benchmark the default synthetic scene (ignores DATA)")
+    p.add_argument("--scenes", default=None, help="comma-separated scene folder names (default: all)")
+    p.add_argument("--out", default="runs/benchmark", help="output folder")
+    p.add_argument("--methods", default=",".join(METHODS), help=f"comma-separated, from {', '.join(METHODS)}")
+    p.add_argument("--minutes", type=float, default=10.0, help="training budget of sceneloc per scene")
+    p.add_argument("--iterations", type=int, default=None, help="cap on sceneloc's training iterations")
+    p.add_argument("--poses", choices=["gt", "sfm"], default="gt",
+                   help="training poses: ground truth, or an SfM map of the training images (sim3-aligned to GT for scoring)")
+    p.add_argument("--sfm-mapper", choices=["incremental", "global"], default="incremental",
+                   help="with --poses sfm: COLMAP's incremental or global mapper")
+    p.add_argument("--models", default=None, help="folder of <scene>.pt models to reuse instead of training")
+    add_device_argument(p)
+    g = p.add_argument_group("synthetic scene (with --synthetic or no DATA)")
+    g.add_argument("--frames", type=int, default=300, help="frames per sequence (2 train + 1 test sequences)")
+    g.add_argument("--width", type=int, default=640)
+    g.add_argument("--height", type=int, default=480)
+    g.add_argument("--seed", type=int, default=0)
+    order = p.add_mutually_exclusive_group()
+    order.add_argument("--serial", dest="parallel", action="store_false", default=argparse.SUPPRESS,
+                       help="build the methods one after the other, each with all cores (the default below "
+                            f"{PARALLEL_MIN_CORES} cores)")
+    order.add_argument("--parallel", dest="parallel", action="store_true", default=argparse.SUPPRESS,
+                       help="build the sift map on one core while sceneloc trains on the others (the default "
+                            f"with {PARALLEL_MIN_CORES} or more cores)")
+    from sceneloc.localization.localizer import PRECISIONS, REFINEMENTS
+
+    p.add_argument("--precision", choices=PRECISIONS, default="auto",
+                   help="sceneloc's query encoder (as `sceneloc localize --precision`)")
+    p.add_argument("--refine", choices=REFINEMENTS, default="auto",
+                   help="sceneloc's last step (as `sceneloc localize --refine`)")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(func=run)
+
+
+def _split(s: str | None) -> list[str] | None:
+    return [x.strip() for x in s.split(",") if x.strip()] if s else None
+
+
+def run(args) -> int:
+    run_benchmark(args.data, args.out, scenes=_split(args.scenes), methods=tuple(_split(args.methods) or ()),
+                           minutes=args.minutes, iterations=args.iterations, poses=args.poses, models=args.models,
+                           device=args.device, sfm_mapper=args.sfm_mapper, synthetic=args.synthetic, frames=args.frames, width=args.width,
+                           height=args.height, seed=args.seed, progress=not args.quiet, parallel=getattr(args, "parallel", None),
+                           precision=args.precision, refine=args.refine)
+    print(Path(args.out, "report.md").read_text())
+    return 0

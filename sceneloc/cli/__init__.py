@@ -1,0 +1,1 @@
+"""The ``sceneloc`` command: one module per subcommand over the Python API."""

@@ -1,0 +1,245 @@
+"""Keyframe refinement: from the network's pose to a precise one, with ORB features of training views.
+
+The regressor predicts one point per 8x8-pixel cell, about a centimetre off, and that caps a query's pose at
+a centimetre or two. A training view with a depth map pins points far more precisely. So training keeps
+up to ``MAX_KEYFRAMES`` evenly spaced training views as keyframes: their ORB features (OpenCV), lifted to
+world points with the view's depth (or, without depth, triangulated from the training poses:
+:mod:`sceneloc.keyframes_build`), and a global descriptor (GeM of the final encoder's features). A query
+matches its own ORB features to the keyframes nearest its network pose (or, when the network found no pose,
+to those most like it by descriptor) and solves PnP again on those matches (:func:`refine_pose`).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+import torch
+
+# 75 keyframes of 1000 corners: 3.3 MB. On a 5-minute model of the default room (150 test
+# frames, guided matching): 150 keyframes gave a median of 0.063 cm (6.5 MB), 75 0.065 cm, 150 of 500 corners 0.097 cm
+MAX_KEYFRAMES = 75
+ORB_FEATURES = 1000  # per keyframe and per query
+ORB_FAST_THRESHOLD = 10  # OpenCV's default (20) finds too few corners on smooth walls
+# one scale: keyframes are picked near the query, so scales match, and the finest corners pin poses best.
+# benchmarks/bench_keyframes.py on a 10-minute model, default room, 300 test frames (2 keyframes, no Cauchy step):
+# 8 levels 98.7% within 5cm/5deg, median 0.168 cm; 4 levels 99.3%, 0.125 cm; 2 levels 99.7%, 0.114 cm;
+# 1 level 100%, 0.103 cm
+ORB_LEVELS = 1
+# photo collections (``sceneloc map`` folders) are another matter: their views are metres apart and see the same
+# surfaces at other scales. On 22 of Lund's 29 street photos (5-minute model, 7 held out) one scale triangulated
+# 338 points and no held-out photo matched its keyframes; 8 scales (1.2 apart, ORB's default) 1632 points and 3
+# of 7 photos matched, their errors 0.2-3.1% of the scene's depth against the network's 1.2-27%
+ORB_LEVELS_PHOTOS = 8
+RATIO = 0.8  # Lowe's ratio test on Hamming distances
+PRIOR_KEYFRAMES = 3  # keyframes matched when the network gave a pose
+RETRIEVAL_KEYFRAMES = 3  # keyframes matched when it did not
+GATE_PX = 40.0  # at 640 px width: a match must reproject this close under the network's pose
+THRESHOLD_PX = 3.0  # RANSAC threshold at 640 px width (ORB corners are within a pixel or two)
+MIN_INLIERS = 30
+# without the network's pose nothing gates the matches, so a share of them must agree too. On a barely trained
+# test model a wrong pose had 32 inliers of 259 matches (12%); in the default room's hard test frames right ones
+# had 42-57 of 110-134 (33-45%), and elsewhere 65-511 (more than 40%)
+RETRIEVAL_MIN_SHARE = 0.25
+# near a wrong network pose the gate lets through matches that agree by chance: two wrong poses (0.67 and 0.80 m
+# off) had 11% and 23% of their gated matches as inliers (55 of 496, 216 of 934), where the 922 right ones on
+# four models (5- and 1-minute, two rooms, lifted and triangulated points) had at least 51%, and those of a small
+# test scene's rough triangulated points 25-59%. So a pose with fewer must beat what retrieval finds, and like a
+# retrieved pose have at least RETRIEVAL_MIN_SHARE (a Lund photo's wrong pose: 33 of 190; right ones 28-50%)
+PRIOR_CONFIDENT_SHARE = 0.5
+DEPTH_EDGE = 0.05  # a corner whose 5x5 neighbourhood spans more depth than this share of its own is on an edge
+GEM_P = 3.0
+
+
+@dataclass
+class Keyframes:
+    """Keyframes of one scene: poses, ORB descriptors and their world points (CSR by keyframe), descriptors."""
+
+    names: list[str]
+    world_from_cam: np.ndarray  # (N, 4, 4)
+    offsets: np.ndarray  # (N + 1,) keyframe i's features are rows offsets[i]:offsets[i + 1]
+    descriptors: np.ndarray  # (M, 32) uint8 ORB
+    xyz: np.ndarray  # (M, 3) float32 world points, metres
+    gem: np.ndarray  # (N, C) float32, unit length
+    lift: str = "depth"  # where the points came from: "depth" maps or "triangulation" from the training poses
+    orb_levels: int = ORB_LEVELS  # the scales ORB looked at, in keyframes and so in queries
+
+    def __len__(self) -> int:
+        return len(self.names)
+
+    def features(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        a, b = self.offsets[i], self.offsets[i + 1]
+        return self.descriptors[a:b], self.xyz[a:b]
+
+    def nearest(self, cam_from_world: np.ndarray, k: int) -> np.ndarray:
+        """The k keyframes closest to a camera by :func:`view_distance`."""
+        return np.argsort(view_distance(self.world_from_cam, np.linalg.inv(cam_from_world)))[:k]
+
+    def most_similar(self, gem_c: np.ndarray, k: int) -> np.ndarray:
+        return np.argsort(-(self.gem @ gem_c))[:k]
+
+    def to_payload(self) -> dict:
+        """Tensors and plain values only (model files load with ``weights_only=True``)."""
+        return {"names": list(self.names), "world_from_cam": torch.from_numpy(self.world_from_cam.astype(np.float64)),
+                "offsets": torch.from_numpy(self.offsets.astype(np.int64)),
+                "descriptors": torch.from_numpy(np.ascontiguousarray(self.descriptors, np.uint8)),
+                "xyz": torch.from_numpy(self.xyz.astype(np.float32)), "gem": torch.from_numpy(self.gem.astype(np.float16)),
+                "lift": self.lift, "orb_levels": int(self.orb_levels)}
+
+    @classmethod
+    def from_payload(cls, d: dict) -> "Keyframes":
+        kf = cls(list(d["names"]), d["world_from_cam"].numpy(), d["offsets"].numpy(), d["descriptors"].numpy(),
+                 d["xyz"].numpy(), d["gem"].float().numpy(), str(d.get("lift", "depth")),
+                 int(d.get("orb_levels", ORB_LEVELS)))
+        n = len(kf.names)
+        if not (kf.world_from_cam.shape == (n, 4, 4) and kf.offsets.shape == (n + 1,) and kf.gem.shape[0] == n
+                and kf.descriptors.shape == (int(kf.offsets[-1]), 32) and kf.xyz.shape == (int(kf.offsets[-1]), 3)):
+            raise ValueError("keyframe arrays do not fit together")
+        return kf
+
+
+def view_distance(world_from_cam_n44: np.ndarray, world_from_cam_44: np.ndarray) -> np.ndarray:
+    """How far apart views are: camera distance (m) plus the angle between viewing directions / 30 degrees."""
+    dist = np.linalg.norm(world_from_cam_n44[:, :3, 3] - world_from_cam_44[:3, 3], axis=1)
+    cos = np.clip(world_from_cam_n44[:, :3, 2] @ world_from_cam_44[:3, 2], -1, 1)
+    return dist + np.degrees(np.arccos(cos)) / 30.0
+
+
+def orb(features: int = ORB_FEATURES, levels: int = ORB_LEVELS):
+    return cv2.ORB_create(nfeatures=features, fastThreshold=ORB_FAST_THRESHOLD, nlevels=levels)
+
+
+def detect(gray_hw: np.ndarray, detector=None) -> tuple[np.ndarray, np.ndarray]:
+    """ORB corners as (uv_n2 in COLMAP's pixel convention, descriptors (n, 32) uint8)."""
+    kp, des = (detector or orb()).detectAndCompute(gray_hw, None)
+    if des is None or not kp:
+        return np.zeros((0, 2)), np.zeros((0, 32), np.uint8)
+    return np.array([k.pt for k in kp], np.float64) + 0.5, des  # OpenCV puts the first pixel's centre at 0
+
+
+def lift(uv_n2: np.ndarray, depth_hw: np.ndarray, K: np.ndarray, world_from_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """World points (n, 3) of pixels from a depth map, and which are usable (valid depth, not on an edge)."""
+    h, w = depth_hw.shape
+    ui = np.clip(np.floor(uv_n2[:, 0]).astype(int), 0, w - 1)
+    vi = np.clip(np.floor(uv_n2[:, 1]).astype(int), 0, h - 1)
+    z = depth_hw[vi, ui].astype(np.float64)
+    box = np.ones((5, 5), np.uint8)
+    span = cv2.dilate(depth_hw, box) - cv2.erode(depth_hw, box)  # a zero (invalid) neighbour makes a wide span
+    ok = (z > 0) & (span[vi, ui] < DEPTH_EDGE * z)
+    rays = np.c_[(uv_n2 - K[:2, 2]) / [K[0, 0], K[1, 1]], np.ones(len(uv_n2))]
+    xyz = (rays * z[:, None]) @ world_from_cam[:3, :3].T + world_from_cam[:3, 3]
+    return xyz, ok
+
+
+def gem(features_bchw: torch.Tensor, p: float = GEM_P) -> np.ndarray:
+    """Generalized-mean pooling of an encoder's (non-negative) features to one unit vector (C,)."""
+    g = features_bchw[0].float().clamp(min=1e-6).pow(p).mean((1, 2)).pow(1.0 / p)
+    return (g / g.norm().clamp(min=1e-12)).cpu().numpy()
+
+
+@dataclass
+class RefineResult:
+    ok: bool
+    reason: str = ""
+    cam_from_world: np.ndarray | None = None
+    inliers: int = 0
+    matches: int = 0
+    keyframes: list[int] = field(default_factory=list)
+    mode: str = ""  # "prior" (keyframes near the network's pose) or "retrieval" (by descriptor)
+
+    @property
+    def confident(self) -> bool:
+        """A pose near the prior that at least ``PRIOR_CONFIDENT_SHARE`` of its matches agree with."""
+        return self.ok and self.mode == "prior" and self.inliers >= PRIOR_CONFIDENT_SHARE * self.matches
+
+
+def _matches(kf: Keyframes, ids, uv_n2: np.ndarray, des: np.ndarray, K: np.ndarray | None = None,
+             cam_from_world: np.ndarray | None = None, gate_px: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """Ratio-tested ORB matches of the query's corners with keyframes ``ids``: (query uv (n, 2), world xyz (n, 3)).
+
+    With a prior ``cam_from_world`` only pairs whose keyframe point projects within ``gate_px`` of the query
+    corner are compared (OpenCV skips masked pairs), so the ratio test weighs only the candidates near the
+    prior, and matching costs less.
+    """
+    from sceneloc.geometry import project
+
+    matcher = cv2.BFMatcher(cv2.NORM_HAMMING)
+    q32 = uv_n2.astype(np.float32)
+    q, p = [], []
+    for i in ids:
+        kdes, kxyz = kf.features(int(i))
+        if len(kdes) < 2:
+            continue
+        mask = None
+        if cam_from_world is not None:
+            proj, z = project(K, cam_from_world, kxyz.astype(np.float64))
+            p32 = np.where(z[:, None] > 0, proj, -1e6).astype(np.float32)
+            # squared distances |q|^2 + |p|^2 - 2 q.p as one product of augmented rows, so that the only
+            # query-by-point temporaries are its result and the mask: inside a query each fresh 4 MB array cost
+            # more than its arithmetic (likely page faults), and summing then subtracting took 3.5 ms a keyframe
+            d2 = np.c_[q32, (q32 * q32).sum(1), np.ones(len(q32), np.float32)] @ \
+                np.c_[-2 * p32, np.ones(len(p32), np.float32), (p32 * p32).sum(1)].T
+            mask = (d2 < gate_px * gate_px).view(np.uint8)
+        for m in (matcher.knnMatch(des, kdes, k=2) if mask is None else matcher.knnMatch(des, kdes, k=2, mask=mask)):
+            if len(m) == 2 and m[0].distance < RATIO * m[1].distance:
+                q.append(m[0].queryIdx)
+                p.append(kxyz[m[0].trainIdx])
+    return uv_n2[q].reshape(-1, 2), np.asarray(p, np.float64).reshape(-1, 3)
+
+
+def _solve(uv, xyz, K, width, iterations, min_inliers):
+    # OpenCV's USAC (P3P samples, MSAC), LM, then pycolmap's Cauchy polish (as for the network's cells). Same model
+    # as above, 3 keyframes near the pose: median 0.087 cm without the polish, 0.067 cm with it, for about 5 ms
+    # more. USAC rather than EPnP RANSAC: 3-point samples need a quarter of the iterations where few matches
+    # agree (retrieval, up to 2000: 100 ms of EPnP on a Lund photo); 150 test frames, alternating, the same
+    # medians on a 1- and a 5-minute model, the keyframe step 21.7 against 22.6 ms and 30.8 against 31.4 ms
+    # a pose that fewer than RETRIEVAL_MIN_SHARE of the matches agree with fails, near the prior or not
+    from sceneloc.localization.pnp import solve_pose
+
+    r = solve_pose(uv, xyz, K, threshold_px=THRESHOLD_PX * width / 640.0, iterations=iterations,
+                   min_inliers=min_inliers, flags=None)
+    if r.ok and r.num_inliers < RETRIEVAL_MIN_SHARE * len(uv):
+        r.ok, r.reason = False, f"only {r.num_inliers} of {len(uv)} matches agree"
+    return r
+
+
+def refine_pose(kf: Keyframes, gray_hw: np.ndarray, K: np.ndarray, prior_cam_from_world: np.ndarray | None = None,
+                gem_c: np.ndarray | None = None, detector=None, min_inliers: int = MIN_INLIERS,
+                corners: tuple[np.ndarray, np.ndarray] | None = None) -> RefineResult:
+    """A query's cam_from_world from ORB matches with keyframes, or ``ok=False`` with the reason.
+
+    With ``prior_cam_from_world`` (the network's pose) the keyframes nearest it are matched and only matches
+    that reproject within ``GATE_PX`` under it count; failing that, or without a prior, the keyframes most
+    similar by the global descriptor ``gem_c`` are matched with no gate. A pose near the prior that fewer than
+    ``PRIOR_CONFIDENT_SHARE`` of its matches agree with stands only if retrieval finds none with more inliers,
+    and one with fewer than ``RETRIEVAL_MIN_SHARE`` never.
+    ``gray_hw`` is the query at the size ``K`` describes; ``corners`` its :func:`detect` output where that is
+    already at hand.
+    """
+    w = gray_hw.shape[1]
+    uv, des = detect(gray_hw, detector) if corners is None else corners
+    if len(uv) < min_inliers:
+        return RefineResult(False, f"keyframes: only {len(uv)} ORB corners in the query")
+    tried: set[int] = set()
+    reason = "keyframes: no prior pose and no descriptor"
+    weak = None  # a pose near the prior that too few of its matches agree with
+    if prior_cam_from_world is not None:
+        ids = kf.nearest(prior_cam_from_world, PRIOR_KEYFRAMES)
+        tried = set(ids.tolist())
+        quv, xyz = _matches(kf, ids, uv, des, K, prior_cam_from_world, GATE_PX * w / 640.0)
+        r = _solve(quv, xyz, K, w, 200, min_inliers)
+        if r.ok:
+            weak = RefineResult(True, "", r.cam_from_world, r.num_inliers, len(quv), sorted(tried), "prior")
+            if weak.confident:
+                return weak
+        else:
+            reason = f"keyframes near the network's pose: {r.reason}"
+    if gem_c is not None:
+        ids = [i for i in kf.most_similar(gem_c, RETRIEVAL_KEYFRAMES + len(tried)) if int(i) not in tried]
+        ids = ids[:RETRIEVAL_KEYFRAMES]
+        quv, xyz = _matches(kf, ids, uv, des)
+        r = _solve(quv, xyz, K, w, 2000, min_inliers)
+        if r.ok and (weak is None or r.num_inliers > weak.inliers):
+            return RefineResult(True, "", r.cam_from_world, r.num_inliers, len(quv), sorted(map(int, ids)), "retrieval")
+        reason = f"{reason}; keyframes by descriptor: {r.reason}" if tried else f"keyframes by descriptor: {r.reason}"
+    return weak or RefineResult(False, reason)

@@ -1,0 +1,458 @@
+"""``sceneloc localize``: a trained model and photos in, camera poses (and whether to trust them) out.
+
+Per image: read it, find its intrinsics (:mod:`sceneloc.queries`), predict scene coordinates (network),
+RANSAC PnP + refinement (:mod:`sceneloc.pnp`), then, where the model has keyframes, ORB matches with those near
+that pose or like the image (:mod:`sceneloc.keyframes`). The output formats are described in
+docs/formats/localization_output.md.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from sceneloc.files import write_text_atomic
+from sceneloc.blas import one_blas_thread
+from sceneloc.errors import InputError
+from sceneloc.geometry import camera_center, intrinsics_matrix, invert_rigid, quat_wxyz_from_matrix, scale_intrinsics
+from sceneloc.localization.queries import (CameraOption, Query, _query_for_file, check_intrinsics, gather_queries,
+                                           model_intrinsics, parse_intrinsics, read_image)
+
+# At 640-pixel image width (the field's usual scale), see threshold_for_width. 20 px measured best with the
+# default 10-minute model on the 300 test frames of the default synthetic room (USAC_FAST; 5cm/5deg):
+# 10 px 62%, 15 px 72%, 20 px 74%, 30 px 72%, 40 px 69% (its coordinates are off by a few cm, so 10 px is too strict).
+DEFAULT_THRESHOLD_PX = 20.0
+OUTPUT_FORMAT = "sceneloc-localization"
+OUTPUT_VERSION = 1
+MAX_CENTER_DISTANCE_SCALES = 10.0  # a camera this many scene radii from the scene centre is implausible
+# Poses from a poor model (benchmarks/bench_localize.py): wrong ones had 20-60 inliers of 1200 cells (< 5%),
+# right ones from a decent model 25-50%. Below 5% a pose is what chance gives, not a localization.
+DEFAULT_MIN_INLIER_RATIO = 0.05
+MIN_SPREAD_SCALES = 0.01  # inlier points spanning less than 1% of the scene radius cannot fix a pose
+PRECISIONS = ("auto", "int8", "fp32")  # of the encoder at query time (Localizer)
+REFINEMENTS = ("auto", "keyframes", "none")  # the last step of a query (Localizer)
+
+
+def threshold_for_width(threshold_px_640: float, width: int) -> float:
+    """Inlier threshold in pixels of an image ``width`` wide, from one given at 640-pixel width.
+
+    Defining it at a fixed width makes one number work for any resolution: a prediction that is off by
+    a given angle is off by twice as many pixels in an image twice as wide.
+    """
+    return threshold_px_640 * width / 640.0
+
+
+@dataclass
+class LocalizationResult:
+    """One image's outcome. ``cam_from_world`` is None when ``status == "failed"``; ``reason`` says why."""
+
+    image: str
+    status: str  # "ok" or "failed"
+    reason: str = ""
+    cam_from_world: np.ndarray | None = None
+    width: int = 0
+    height: int = 0
+    K: np.ndarray | None = None  # intrinsics used, in pixels of the given image
+    intrinsics_source: str = ""  # "cli", "scene", "exif" or "model"
+    inliers: int = 0
+    points: int = 0  # correspondences (network output cells)
+    reprojection_error_px: float = float("nan")  # median over inliers, pixels of the given image
+    threshold_px: float = float("nan")  # inlier threshold used, pixels of the given image
+    time_ms: float = 0.0  # everything for this image, reading the file included
+    time_ms_network: float = 0.0  # resize + network
+    time_ms_ransac: float = 0.0  # RANSAC + refinement
+    refinement: str = ""  # "keyframes" when the pose comes from ORB matches with keyframes, else "" (network only)
+    keyframe_inliers: int = 0
+    keyframe_mode: str = ""  # "prior" (keyframes near the network's pose) or "retrieval" (most similar ones)
+    time_ms_keyframes: float = 0.0
+    bad_input: bool = False  # failed because of the input (unreadable file, unusable intrinsics)
+
+    @property
+    def ok(self) -> bool:
+        return self.status == "ok"
+
+    @property
+    def inlier_ratio(self) -> float:
+        return self.inliers / self.points if self.points else 0.0
+
+    @property
+    def world_from_cam(self) -> np.ndarray | None:
+        return None if self.cam_from_world is None else invert_rigid(self.cam_from_world)
+
+    @property
+    def camera_center(self) -> np.ndarray | None:
+        return None if self.cam_from_world is None else camera_center(self.cam_from_world)
+
+    def to_dict(self) -> dict:
+        """The JSON form (see docs/formats/localization_output.md)."""
+        ok = self.cam_from_world is not None
+        d = {"image": self.image, "status": self.status, "reason": self.reason,
+             "cam_from_world": {"quat_wxyz": quat_wxyz_from_matrix(self.cam_from_world[:3, :3]).tolist(),
+                                "t": self.cam_from_world[:3, 3].tolist()} if ok else None,
+             "world_from_cam": self.world_from_cam.tolist() if ok else None,
+             "camera_center": self.camera_center.tolist() if ok else None,
+             "inliers": self.inliers, "points": self.points, "inlier_ratio": self.inlier_ratio,
+             "reprojection_error_px": _num(self.reprojection_error_px), "threshold_px": _num(self.threshold_px),
+             "width": self.width, "height": self.height,
+             "intrinsics": None if self.K is None else {
+                 "fx": float(self.K[0, 0]), "fy": float(self.K[1, 1]), "cx": float(self.K[0, 2]),
+                 "cy": float(self.K[1, 2]), "source": self.intrinsics_source},
+             "time_ms": round(self.time_ms, 3), "time_ms_network": round(self.time_ms_network, 3),
+             "time_ms_ransac": round(self.time_ms_ransac, 3),
+             "refinement": self.refinement or None, "keyframe_mode": self.keyframe_mode or None,
+             "keyframe_inliers": self.keyframe_inliers, "time_ms_keyframes": round(self.time_ms_keyframes, 3)}
+        return d
+
+
+def _num(x: float) -> float | None:
+    return None if x is None or not math.isfinite(x) else float(x)
+
+
+class Localizer:
+    """Load a model once, then localize images one by one.
+
+    ``threshold_px`` is the RANSAC inlier threshold at 640-pixel image width (scaled to each image).
+    ``precision`` "auto" runs the encoder in int8 on a CPU when the model file has its calibration
+    (:mod:`sceneloc.int8`), else in fp32; "int8" requires it; "fp32" never uses it. The chosen one is
+    ``self.precision``. ``refine`` "auto" refines each pose with ORB matches against the model's keyframes
+    (:mod:`sceneloc.keyframes`) where it has them; "keyframes" requires them; "none" keeps the network's pose.
+    The chosen one is ``self.refine``.
+    """
+
+    def __init__(self, model_path: str | Path, device: str = "auto", threshold_px: float = DEFAULT_THRESHOLD_PX,
+                 iterations: int | None = None, min_inliers: int | None = None,
+                 min_inlier_ratio: float = DEFAULT_MIN_INLIER_RATIO, camera: CameraOption | None = None,
+                 precision: str = "auto", refine: str = "auto"):
+        from sceneloc.network.model import load_model, pick_device
+        from sceneloc.localization import pnp
+
+        self.device = pick_device(device)
+        self.model_path = Path(model_path)
+        self.model = load_model(model_path, self.device)
+        self.precision = _pick_precision(precision, self.model, self.device, self.model_path)
+        self.refine = _pick_refinement(refine, self.model, self.model_path)
+        self._orb = None
+        self.threshold_px = float(threshold_px)
+        self.iterations = iterations or pnp.DEFAULT_ITERATIONS
+        self.min_inliers = pnp.DEFAULT_MIN_INLIERS if min_inliers is None else min_inliers
+        self.min_inlier_ratio = float(min_inlier_ratio)
+        self.camera = camera or CameraOption()
+        self._center = self.model.net.center.detach().cpu().numpy().reshape(3).astype(float)
+        self._scale = float(self.model.net.scale)
+        self._scene_cache: dict = {}
+
+    def intrinsics(self, query: Query | None, width: int, height: int, exif_focal: float | None,
+                   what: str) -> tuple[np.ndarray, str]:
+        """(K, source) for an image: command line, else its scene, else EXIF, else the training camera.
+
+        A scene's calibration comes before EXIF: EXIF gives the nominal lens focal length only.
+        """
+        K = self.camera.for_image(width, height)
+        source = "cli"
+        if K is None and query is not None and query.scene_K is not None:
+            sw, sh = query.scene_size
+            K, source = scale_intrinsics(query.scene_K, width / sw, height / sh), "scene"
+        if K is None and exif_focal is not None:
+            K, source = intrinsics_matrix(exif_focal, exif_focal, width / 2, height / 2), "exif"
+        if K is None:
+            K, source = model_intrinsics(self.model.K, self.model.train_size, width, height), "model"
+        if K is None:
+            tw, th = self.model.train_size
+            raise InputError(f"{what}: no intrinsics for this {width}x{height} image (no EXIF focal length, and the "
+                             f"model's training camera is {tw}x{th}, another aspect ratio); pass --focal F or "
+                             f"--intrinsics fx,fy,cx,cy")
+        check_intrinsics(K, width, height, f"{what}: intrinsics ({source})")
+        return K, source
+
+    def localize(self, image: str | Path | np.ndarray, K: np.ndarray | None = None, name: str | None = None,
+                 query: Query | None = None) -> LocalizationResult:
+        """Localize one image (a path or an RGB uint8 array). Bad input gives a failed result, not an exception."""
+        t0 = time.perf_counter()
+        if name is None:
+            name = "<array>" if isinstance(image, np.ndarray) else str(image)
+        try:
+            if isinstance(image, np.ndarray):
+                rgb, exif_focal = _check_array(image), None
+            else:
+                if query is None:  # a frame of a 7-Scenes scene gets that scene's intrinsics
+                    query = _query_for_file(name, Path(image), self._scene_cache)
+                rgb, exif_focal = read_image(Path(image))
+            h, w = rgb.shape[:2]
+            if K is not None:
+                K = np.asarray(K, dtype=np.float64)
+                if K.shape != (3, 3):
+                    raise InputError(f"{name}: K must be a 3x3 matrix, got shape {K.shape}")
+                check_intrinsics(K, w, h, f"{name}: intrinsics (given)")
+                source = "given"
+            else:
+                K, source = self.intrinsics(query, w, h, exif_focal, name)
+        except InputError as e:
+            return LocalizationResult(name, "failed", str(e), time_ms=1000 * (time.perf_counter() - t0), bad_input=True)
+        with one_blas_thread():  # numpy's idle BLAS threads would spin on the cores torch needs
+            return self._solve(rgb, K, source, name, t0)
+
+    def _solve(self, rgb: np.ndarray, K: np.ndarray, source: str, name: str, t0: float) -> LocalizationResult:
+        from sceneloc.network.model import predict_query
+        from sceneloc.localization.pnp import ROBUST_SCALE, refine_lm, refine_robust, solve_pose
+
+        h, w = rgb.shape[:2]
+        use_kf = self.refine == "keyframes"
+        t1 = time.perf_counter()
+        xyz, uv, gem_c = predict_query(self.model, rgb, K, int8=self.precision == "int8", descriptor=use_kf)
+        t2 = time.perf_counter()
+        thr = threshold_for_width(self.threshold_px, w)
+        # with keyframes the network's pose is only their prior: its LM rounds (2 ms) are skipped and its robust
+        # polish (7 ms) waits until they fail
+        r = solve_pose(uv, xyz, K, threshold_px=thr, iterations=self.iterations, min_inliers=self.min_inliers,
+                       min_inlier_ratio=self.min_inlier_ratio, robust_scale=0.0 if use_kf else ROBUST_SCALE,
+                       lm=not use_kf)
+        t3 = time.perf_counter()
+        res = LocalizationResult(name, "ok" if r.ok else "failed", r.reason, r.cam_from_world, w, h, K, source,
+                                 r.num_inliers, r.num_points, r.median_reprojection_error_px, thr,
+                                 time_ms_network=1000 * (t2 - t1), time_ms_ransac=1000 * (t3 - t2))
+        if res.ok:
+            res.reason = self._implausible(r, xyz)
+            if res.reason:
+                res.status, res.cam_from_world = "failed", None
+        if use_kf:
+            polished: list[np.ndarray] = []
+
+            def polish_network_pose() -> np.ndarray:
+                # the LM rounds and the Cauchy step that --refine none gives the network's pose; once
+                if not polished:
+                    t4 = time.perf_counter()
+                    valid = np.isfinite(uv).all(1) & np.isfinite(xyz).all(1)
+                    pose, err, inl = refine_lm(res.cam_from_world, uv[valid], xyz[valid], r.inlier_mask[valid], K, thr)
+                    res.cam_from_world, _, _ = refine_robust(pose, uv[valid], xyz[valid], inl, K, thr, errors_n=err)
+                    res.time_ms_ransac += 1000 * (time.perf_counter() - t4)
+                    polished.append(res.cam_from_world)
+                return polished[0]
+
+            if not self._refine_with_keyframes(res, rgb, gem_c, polish_network_pose) and res.ok:
+                polish_network_pose()  # the network's pose stands
+        res.time_ms = 1000 * (time.perf_counter() - t0)
+        return res
+
+    def _refine_with_keyframes(self, res: LocalizationResult, rgb: np.ndarray, gem_c: np.ndarray,
+                               polish_network_pose: Callable[[], np.ndarray]) -> bool:
+        """Replace the network's pose by one from ORB matches with keyframes, or find one where it failed;
+        False where the keyframes gave no pose.
+
+        The first try takes the network's RANSAC pose as it is. Where that gives no confident pose, the network's
+        pose is polished (LM and the Cauchy step, which it needs anyway should the keyframes fail) and the
+        keyframes near it are tried again: on three held-out Lund photos (5-minute model, every 4th photo held
+        out) the unpolished pose let through 135-190 gated matches of which 28-33 agreed, too few, and the
+        polished one 217-233 with 72-76.
+        """
+        import cv2
+
+        from sceneloc.localization.keyframes import detect, orb, refine_pose
+
+        t = time.perf_counter()
+        if self._orb is None:
+            # the keyframes' scales; 600 corners instead of 1000: 8 ms less, median 0.089 cm instead of 0.067
+            self._orb = orb(levels=self.model.keyframes.orb_levels)
+        gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
+        corners = detect(gray, self._orb)
+        kr = refine_pose(self.model.keyframes, gray, res.K, res.cam_from_world if res.ok else None, gem_c,
+                         corners=corners)
+        t_polish = res.time_ms_ransac
+        if res.ok and not kr.confident:
+            again = refine_pose(self.model.keyframes, gray, res.K, polish_network_pose(), None, corners=corners)
+            if again.ok and (again.confident or not kr.ok or again.inliers > kr.inliers):
+                kr = again
+        t_polish = res.time_ms_ransac - t_polish  # counted as the network's, not the keyframes'
+        if kr.ok:
+            dist = float(np.linalg.norm(camera_center(kr.cam_from_world) - self._center))
+            if dist > MAX_CENTER_DISTANCE_SCALES * self._scale:
+                kr.ok = False
+        if kr.ok:
+            res.status, res.reason, res.cam_from_world = "ok", "", kr.cam_from_world
+            res.refinement, res.keyframe_mode, res.keyframe_inliers = "keyframes", kr.mode, kr.inliers
+        elif not res.ok:  # both failed: say why for both
+            res.reason = f"{res.reason}; {kr.reason or 'keyframes: the pose is implausibly far from the scene'}"
+        res.time_ms_keyframes = 1000 * (time.perf_counter() - t) - t_polish
+        return kr.ok
+
+    def _implausible(self, r, xyz: np.ndarray) -> str:
+        """Why a RANSAC pose cannot be trusted given the scene's size, or "" when it can."""
+        from sceneloc.localization.pnp import inlier_spread
+
+        dist = float(np.linalg.norm(camera_center(r.cam_from_world) - self._center))
+        if dist > MAX_CENTER_DISTANCE_SCALES * self._scale:
+            return f"implausible pose: camera {dist:.1f} m from the scene centre (scene radius about {self._scale:.1f} m)"
+        spread, _ = inlier_spread(xyz[r.inlier_mask], r.cam_from_world)
+        if spread < MIN_SPREAD_SCALES * self._scale:
+            # a model that predicts nearly one point everywhere lets RANSAC park the camera right next to it
+            return (f"implausible pose: the {r.num_inliers} inlier points span only {100 * spread:.1f} cm "
+                    f"(scene radius about {self._scale:.1f} m)")
+        return ""
+
+
+def _pick_precision(precision: str, model, device, path: Path) -> str:
+    """"int8" or "fp32" for a Localizer (see its docstring); InputError when "int8" cannot be had."""
+    from sceneloc.network import int8
+
+    if precision not in PRECISIONS:
+        raise InputError(f"precision {precision!r}: must be one of {', '.join(PRECISIONS)}")
+    why = ("the model file has no int8 calibration (trained by an older sceneloc)" if not model.meta.get("int8")
+           else f"this torch has no {int8.ENGINE} int8 kernels" if not int8.available()
+           else "int8 queries run on a CPU only" if device.type != "cpu" else "")
+    if precision == "int8" and why:
+        raise InputError(f"{path}: --precision int8: {why}; use --precision fp32")
+    if precision == "fp32" or why:
+        return "fp32"
+    try:
+        model.int8_encoder  # built here, so that a record that does not fit fails now and not per image
+    except ValueError as e:
+        if precision == "int8":
+            raise InputError(f"{path}: --precision int8: {e}") from None
+        return "fp32"
+    return "int8"
+
+
+def _pick_refinement(refine: str, model, path: Path) -> str:
+    """"keyframes" or "none" for a Localizer (see its docstring); InputError when keyframes cannot be had."""
+    if refine not in REFINEMENTS:
+        raise InputError(f"refine {refine!r}: must be one of {', '.join(REFINEMENTS)}")
+    if refine == "keyframes" and model.keyframes is None:
+        raise InputError(f"{path}: --refine keyframes: the model file has no keyframes (trained without depth maps, "
+                         f"with --keyframes 0, or by an older sceneloc); use --refine none")
+    return "keyframes" if refine != "none" and model.keyframes is not None else "none"
+
+
+def _check_array(image: np.ndarray) -> np.ndarray:
+    if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8 or min(image.shape[:2]) < 8:
+        raise InputError(f"image array must be RGB uint8 (h, w, 3) of at least 8x8 pixels, "
+                         f"got {image.dtype} {image.shape}")
+    return image
+
+
+# --- output ----------------------------------------------------------------------------------------
+
+def _fmt(x: float) -> str:
+    return repr(float(x))  # shortest text that reads back to the same double
+
+
+def txt_lines(results: list[LocalizationResult]) -> list[str]:
+    """``name qw qx qy qz tx ty tz`` (cam_from_world) for every localized image; failed ones are left out."""
+    lines = []
+    for r in results:
+        if r.cam_from_world is None:
+            continue
+        q = quat_wxyz_from_matrix(r.cam_from_world[:3, :3])
+        lines.append(" ".join([r.image, *map(_fmt, q), *map(_fmt, r.cam_from_world[:3, 3])]))
+    return lines
+
+
+def to_json(results: list[LocalizationResult], model_path: str, threshold_px: float, precision: str | None = None,
+            refine: str | None = None) -> dict:
+    return {"format": OUTPUT_FORMAT, "version": OUTPUT_VERSION, "model": str(model_path),
+            "threshold_px_at_640": threshold_px, "precision": precision, "refine": refine, "localized": sum(r.ok for r in results), "images": len(results),
+            "results": [r.to_dict() for r in results]}
+
+
+def table(results: list[LocalizationResult]) -> str:
+    """A short human-readable table (cm, degrees are not needed here: centre in metres). ``keyframes``: the
+    keyframe pose's inliers and how its keyframes were chosen, or - where the pose is the network's."""
+    rows = [("image", "status", "inliers", "ratio", "err px", "keyframes", "centre x y z (m)", "ms", "reason")]
+    for r in results:
+        c = r.camera_center
+        rows.append((r.image, r.status, str(r.inliers) if r.points else "-", f"{r.inlier_ratio:.2f}" if r.points else "-",
+                     f"{r.reprojection_error_px:.2f}" if math.isfinite(r.reprojection_error_px) else "-",
+                     f"{r.keyframe_inliers} ({r.keyframe_mode})" if r.refinement else "-",
+                     " ".join(f"{v:+.3f}" for v in c) if c is not None else "-", f"{r.time_ms:.0f}", r.reason))
+    widths = [max(len(row[i]) for row in rows) for i in range(len(rows[0]) - 1)]
+    return "\n".join("  ".join(v.ljust(wd) for v, wd in zip(row[:-1], widths)) + "  " + row[-1] for row in rows)
+
+
+# --- CLI -------------------------------------------------------------------------------------------
+
+def add_parser(sub) -> None:
+    from sceneloc.cli.main import add_device_argument
+
+    p = sub.add_parser("localize", help="camera poses of photos from a trained model",
+                       description="Localize images with a trained sceneloc model: scene coordinates, RANSAC PnP, "
+                                   "refinement. Output format: docs/formats/localization_output.md.",
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("model", help="model file written by `sceneloc train`")
+    p.add_argument("images", nargs="+", metavar="IMAGE",
+                   help="image files, folders of images, 7-Scenes sequence folders (colour frames) or scene folders "
+                        "(test split)")
+    cam = p.add_mutually_exclusive_group()
+    cam.add_argument("--focal", type=float, help="focal length in pixels of the given images (principal point at "
+                                                 "the centre); default: scene intrinsics, EXIF, or the model's camera")
+    cam.add_argument("--intrinsics", metavar="FX,FY,CX,CY", help="intrinsics in pixels of the given images")
+    p.add_argument("--out", help="output file (written atomically); without it a table is printed")
+    p.add_argument("--format", choices=["json", "txt"], help="output format (default: from --out's suffix, else json)")
+    p.add_argument("--threshold", type=float, default=DEFAULT_THRESHOLD_PX,
+                   help="RANSAC inlier threshold in pixels at 640-pixel image width (scaled to each image)")
+    p.add_argument("--iterations", type=int, default=None, help="maximum RANSAC iterations (default 1000)")
+    p.add_argument("--min-inlier-ratio", type=float, default=DEFAULT_MIN_INLIER_RATIO,
+                   help="fewer inliers than this fraction of the network's cells: failed (chance level)")
+    p.add_argument("--threads", type=int, default=None,
+                   help="CPU threads for the network (default: torch's choice); on cores shared with other jobs "
+                        "1 can be much faster (benchmarks/bench_localize.py)")
+    p.add_argument("--precision", choices=PRECISIONS, default="auto",
+                   help="the encoder's arithmetic: auto = int8 on a CPU when the model has its calibration "
+                        "(faster, within about a frame in 300 of fp32's accuracy), else fp32")
+    p.add_argument("--refine", choices=REFINEMENTS, default="auto",
+                   help="auto = refine each pose with ORB matches against the model's keyframes where it has them "
+                        "(more precise, and finds poses the network missed), none = the network's pose only")
+    add_device_argument(p)
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from tqdm import tqdm
+
+    if args.threads is not None:
+        if args.threads < 1:
+            raise InputError(f"--threads {args.threads}: must be at least 1")
+        import torch
+
+        torch.set_num_threads(args.threads)
+
+    if args.focal is not None and not (math.isfinite(args.focal) and args.focal > 0):
+        raise InputError(f"--focal {args.focal:g}: must be a positive number of pixels")
+    if not (math.isfinite(args.threshold) and args.threshold > 0):
+        raise InputError(f"--threshold {args.threshold:g}: must be a positive number of pixels")
+    camera = CameraOption(focal=args.focal, K=parse_intrinsics(args.intrinsics) if args.intrinsics else None)
+    fmt = args.format or ("txt" if args.out and args.out.lower().endswith(".txt") else "json")
+    queries = gather_queries(args.images)
+    if not 0 <= args.min_inlier_ratio < 1:
+        raise InputError(f"--min-inlier-ratio {args.min_inlier_ratio:g}: must be in [0, 1)")
+    loc = Localizer(args.model, device=args.device, threshold_px=args.threshold, iterations=args.iterations,
+                    min_inlier_ratio=args.min_inlier_ratio, camera=camera, precision=args.precision,
+                    refine=args.refine)
+    results = []
+    show = len(queries) > 1 and sys.stderr.isatty()
+    for q in tqdm(queries, desc="localize", unit="img", disable=not show):
+        results.append(loc.localize(q.path, name=q.name, query=q))
+    bad = [r for r in results if r.bad_input]
+    if len(bad) == len(results):
+        more = f" (and {len(bad) - 1} more images failed the same way or similarly)" if len(bad) > 1 else ""
+        raise InputError(f"{bad[0].reason}{more}")
+    for r in bad:
+        print(f"sceneloc: warning: {r.reason}", file=sys.stderr)
+    n_ok = sum(r.ok for r in results)
+    if args.out:
+        text = json.dumps(to_json(results, args.model, args.threshold, loc.precision, loc.refine), indent=1) + "\n" if fmt == "json" else \
+            "".join(line + "\n" for line in txt_lines(results))
+        write_text_atomic(args.out, text)
+        print(f"localized {n_ok}/{len(results)} images -> {args.out}")
+    elif args.format == "json":
+        print(json.dumps(to_json(results, args.model, args.threshold, loc.precision, loc.refine), indent=1))
+    elif args.format == "txt":
+        print("\n".join(txt_lines(results)))
+    else:
+        print(table(results))
+        print(f"localized {n_ok}/{len(results)} images")
+    return 0

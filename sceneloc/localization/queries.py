@@ -1,0 +1,203 @@
+"""Where a query image's camera comes from, and which files are queries.
+
+Intrinsics for a photo: the command line, else its 7-Scenes scene, else EXIF, else the model's training
+camera (``sceneloc.localize.Localizer.intrinsics`` picks among them). Queries: image files, folders and
+7-Scenes scenes expanded to a list of images, each with its scene's camera where it has one.
+"""
+from __future__ import annotations
+
+import math
+import re
+import struct
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from sceneloc.scenes.sevenscenes import IMAGE_SUFFIXES, is_scene_folder, load_scene
+from sceneloc.errors import InputError
+from sceneloc.geometry import intrinsics_matrix, scale_intrinsics
+
+_COLOR_RE = re.compile(r"\.color\.(png|jpe?g)$", re.IGNORECASE)
+
+
+# --- intrinsics ------------------------------------------------------------------------------------
+
+@dataclass
+class CameraOption:
+    """Intrinsics from the command line: a focal length (principal point at the centre) or a full K."""
+
+    focal: float | None = None
+    K: np.ndarray | None = None
+
+    def for_image(self, width: int, height: int) -> np.ndarray | None:
+        if self.K is not None:
+            return self.K
+        if self.focal is not None:
+            return intrinsics_matrix(self.focal, self.focal, width / 2, height / 2)
+        return None
+
+
+def parse_intrinsics(text: str) -> np.ndarray:
+    """``fx,fy,cx,cy`` -> 3x3 K."""
+    try:
+        fx, fy, cx, cy = (float(v) for v in text.split(","))
+    except ValueError:
+        raise InputError(f"--intrinsics {text!r}: expected four numbers fx,fy,cx,cy") from None
+    if not all(math.isfinite(v) for v in (fx, fy, cx, cy)) or fx <= 0 or fy <= 0:
+        raise InputError(f"--intrinsics {text!r}: focal lengths must be positive and all values finite")
+    return intrinsics_matrix(fx, fy, cx, cy)
+
+
+def check_intrinsics(K: np.ndarray, width: int, height: int, what: str) -> None:
+    """Refuse intrinsics that cannot belong to this image (typically: given for another resolution)."""
+    if not (np.all(np.isfinite(K)) and K[0, 0] > 0 and K[1, 1] > 0):
+        raise InputError(f"{what}: focal lengths must be positive and finite")
+    cx, cy = K[0, 2], K[1, 2]
+    if not (0 < cx < width and 0 < cy < height):
+        raise InputError(f"{what}: principal point ({cx:g}, {cy:g}) lies outside the {width}x{height} image "
+                         f"(intrinsics for another image size?)")
+
+
+def model_intrinsics(train_K: np.ndarray, train_size: tuple[int, int], width: int, height: int) -> np.ndarray | None:
+    """The training camera for an image of the same size or aspect ratio (scaled); else None."""
+    tw, th = train_size
+    if (width, height) == (tw, th):
+        return np.asarray(train_K, float)
+    if abs(width / height - tw / th) < 0.01 * tw / th:
+        return scale_intrinsics(np.asarray(train_K, float), width / tw, height / th)
+    return None
+
+
+# --- EXIF (read with OpenCV, which hands over the raw TIFF block; no extra dependency) ---------------
+
+_TAG_EXIF_IFD = 0x8769
+_TAG_FOCAL_35MM = 0xA405  # FocalLengthIn35mmFilm, SHORT, millimetres
+_DIAGONAL_35MM = math.hypot(36.0, 24.0)
+
+
+def exif_focal_px(tiff: bytes, width: int, height: int) -> float | None:
+    """Focal length in pixels from EXIF's 35 mm-equivalent focal length, or None.
+
+    The 35 mm equivalent is defined over the frame diagonal (36 x 24 mm), so f_px = f35 * diag_px / 43.27;
+    it does not depend on the image's orientation or resolution. Anything malformed gives None.
+    """
+    try:
+        if tiff[:4] == b"Exif":  # some writers keep the APP1 prefix
+            tiff = tiff[6:]
+        end = {b"II": "<", b"MM": ">"}[tiff[:2]]
+        if struct.unpack(end + "H", tiff[2:4])[0] != 42:
+            return None
+
+        def entries(offset: int) -> dict:
+            n = struct.unpack(end + "H", tiff[offset:offset + 2])[0]
+            out = {}
+            for i in range(min(n, 512)):
+                tag, typ, _count, raw = struct.unpack(end + "HHI4s", tiff[offset + 2 + 12 * i:offset + 14 + 12 * i])
+                out[tag] = (typ, raw)
+            return out
+
+        ifd0 = entries(struct.unpack(end + "I", tiff[4:8])[0])
+        tags = dict(ifd0)
+        if _TAG_EXIF_IFD in ifd0:
+            tags.update(entries(struct.unpack(end + "I", ifd0[_TAG_EXIF_IFD][1])[0]))
+        if _TAG_FOCAL_35MM not in tags:
+            return None
+        typ, raw = tags[_TAG_FOCAL_35MM]
+        f35 = struct.unpack(end + "H", raw[:2])[0] if typ == 3 else struct.unpack(end + "I", raw)[0]
+    except (KeyError, struct.error, IndexError):
+        return None
+    if not 1 <= f35 <= 2000:  # 0 means "unknown"
+        return None
+    return f35 * math.hypot(width, height) / _DIAGONAL_35MM
+
+
+# --- inputs ----------------------------------------------------------------------------------------
+
+@dataclass
+class Query:
+    """One image to localize: its name as given, its path, and the intrinsics of its scene if known."""
+
+    name: str
+    path: Path
+    scene_K: np.ndarray | None = None
+    scene_size: tuple[int, int] | None = None
+
+
+def _scene_camera(root: Path, cache: dict) -> tuple[np.ndarray, tuple[int, int]] | None:
+    """(K, (width, height)) of a 7-Scenes scene folder, or None if it cannot be read as one."""
+    if root not in cache:
+        try:
+            scene = load_scene(root)
+            cache[root] = (scene.K, (scene.width, scene.height))
+        except InputError:
+            cache[root] = None
+    return cache[root]
+
+
+def gather_queries(args: list[str]) -> list[Query]:
+    """Images from files and folders, in the order given.
+
+    A folder contributes its images, sorted (not recursively); a 7-Scenes sequence folder only its
+    ``*.color.*`` frames; a 7-Scenes scene folder its test split. Frames inside a scene folder carry
+    that scene's intrinsics. A folder without images is an error; a missing file becomes a failed result.
+    """
+    queries: list[Query] = []
+    cache: dict = {}
+    for arg in args:
+        p = Path(arg)
+        if p.is_dir() and is_scene_folder(p):
+            scene = load_scene(p)
+            if not scene.test:
+                raise InputError(f"{p}: scene folder has no test split (TestSplit.txt) to localize")
+            cache[p] = (scene.K, (scene.width, scene.height))
+            for f in scene.test:
+                queries.append(Query(str(p / f.color_path.relative_to(scene.root)), f.color_path, scene.K,
+                                     (scene.width, scene.height)))
+            continue
+        if p.is_dir():
+            files = sorted(q for q in p.iterdir() if q.is_file() and q.suffix.lower() in IMAGE_SUFFIXES)
+            color = [q for q in files if _COLOR_RE.search(q.name)]
+            files = color or files  # a 7-Scenes sequence: colour frames only, never depth maps
+            if not files:
+                raise InputError(f"{p}: folder holds no images ({', '.join(IMAGE_SUFFIXES)})")
+            for q in files:
+                queries.append(_query_for_file(str(Path(arg) / q.name), q, cache))
+            continue
+        queries.append(_query_for_file(arg, p, cache))
+    if not queries:
+        raise InputError("no images given")
+    return queries
+
+
+def _query_for_file(name: str, path: Path, cache: dict) -> Query:
+    # a frame of a 7-Scenes scene: <scene>/seq-XX/frame-XXXXXX.color.png
+    if _COLOR_RE.search(path.name) and path.parent.name.startswith("seq-") and is_scene_folder(path.parent.parent):
+        cam = _scene_camera(path.parent.parent, cache)
+        if cam is not None:
+            return Query(name, path, cam[0], cam[1])
+    return Query(name, path)
+
+
+def read_image(path: Path) -> tuple[np.ndarray, float | None]:
+    """RGB uint8 and the EXIF focal length in pixels (None without one). EXIF orientation is applied."""
+    import cv2
+
+    if not path.is_file():
+        raise InputError(f"{path}: no such image file")
+    exif = None
+    if hasattr(cv2, "imreadWithMetadata"):
+        img, types, meta = cv2.imreadWithMetadata(str(path), cv2.IMREAD_COLOR)
+        for t, m in zip(list(types) if types is not None else [], meta or []):
+            if t == cv2.IMAGE_METADATA_EXIF:
+                exif = bytes(np.asarray(m).ravel())
+    else:  # older OpenCV: no metadata
+        img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if img is None or img.size == 0:
+        raise InputError(f"{path}: cannot read image (empty, damaged or not an image)")
+    h, w = img.shape[:2]
+    focal = exif_focal_px(exif, w, h) if exif else None
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB), focal
+
+
+# --- the localizer ---------------------------------------------------------------------------------

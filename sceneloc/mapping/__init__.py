@@ -1,0 +1,1 @@
+"""The map stage: structure from motion (pycolmap) and the map folder format."""

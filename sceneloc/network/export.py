@@ -1,0 +1,93 @@
+"""``sceneloc export``: what a model believes the scene looks like, as a coloured point cloud (PLY).
+
+Each output cell of the network gives a world point; its colour is the image pixel it stands for. The
+frames are those of a 7-Scenes-format scene (by default the one the model was trained on, from its
+metadata), so the cloud can be overlaid on the scene's own geometry to see where the model is wrong.
+"""
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+
+from sceneloc.files import write_bytes_atomic
+from sceneloc.scenes.sevenscenes import load_scene
+from sceneloc.errors import InputError
+
+
+def scene_point_cloud(model, scene, max_frames: int = 100, split: str = "train") -> tuple[np.ndarray, np.ndarray]:
+    """(xyz_n3 world metres, rgb_n3 uint8) predicted for up to ``max_frames`` frames spread over ``split``."""
+    from sceneloc.network.model import predict_coords
+
+    frames = scene.split(split) or scene.train + scene.test
+    if not frames:
+        raise InputError(f"{scene.root}: scene has no frames")
+    pick = np.unique(np.linspace(0, len(frames) - 1, min(max_frames, len(frames))).round().astype(int))
+    xyz_all, rgb_all = [], []
+    for i in pick:
+        rgb = scene.load_color(frames[i])
+        xyz, uv = predict_coords(model, rgb, scene.K)
+        h, w = rgb.shape[:2]
+        # uv follows COLMAP's convention (pixel centres at +0.5): floor gives the pixel index
+        col = np.clip(np.floor(uv[:, 0]).astype(int), 0, w - 1)
+        row = np.clip(np.floor(uv[:, 1]).astype(int), 0, h - 1)
+        ok = np.isfinite(xyz).all(1)
+        xyz_all.append(xyz[ok])
+        rgb_all.append(rgb[row[ok], col[ok]])
+    return np.concatenate(xyz_all), np.concatenate(rgb_all)
+
+
+def write_ply(path: Path, xyz_n3: np.ndarray, rgb_n3: np.ndarray) -> None:
+    """Binary PLY with per-vertex colour, written via a temporary file and a rename."""
+    import trimesh
+
+    path = Path(path)
+    colors = np.concatenate([rgb_n3.astype(np.uint8), np.full((len(rgb_n3), 1), 255, np.uint8)], 1)
+    data = trimesh.PointCloud(np.asarray(xyz_n3, np.float64), colors=colors).export(file_type="ply")
+    write_bytes_atomic(path, data)
+
+
+def export_point_cloud(model_path: str | Path, out: str | Path, scene: str | Path | None = None,
+                       max_frames: int = 100, device: str = "auto", split: str = "train") -> int:
+    """Write the model's view of ``scene`` (default: its training scene) to ``out`` (.ply). Returns the point count."""
+    from sceneloc.network.model import load_model, pick_device
+
+    out = Path(out)
+    if out.suffix.lower() != ".ply":
+        raise InputError(f"{out}: the point cloud is written as PLY; name the file *.ply")
+    if max_frames < 1:
+        raise InputError(f"--max-frames {max_frames}: must be at least 1")
+    model = load_model(model_path, pick_device(device))
+    if scene is None:
+        scene = model.meta.get("scene")
+        if not scene:
+            raise InputError(f"{model_path}: the model does not name its training scene; pass --scene SCENE")
+        if not Path(scene).is_dir():
+            raise InputError(f"{model_path}: its training scene {scene} is not here; pass --scene SCENE")
+    xyz, rgb = scene_point_cloud(model, load_scene(Path(scene)), max_frames=max_frames, split=split)
+    write_ply(out, xyz, rgb)
+    return len(xyz)
+
+
+def add_parser(sub) -> None:
+    from sceneloc.cli.main import add_device_argument
+
+    p = sub.add_parser("export", help="the scene as a coloured point cloud predicted by a model",
+                       description="Write the scene coordinates a model predicts for a scene's frames, coloured by "
+                                   "the image pixels, as a PLY point cloud.",
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("model", help="model file written by `sceneloc train`")
+    p.add_argument("out", help="output .ply file (written atomically)")
+    p.add_argument("--scene", help="7-Scenes-format scene folder (default: the model's training scene)")
+    p.add_argument("--split", choices=["train", "test"], default="train", help="which frames to use")
+    p.add_argument("--max-frames", type=int, default=100, help="frames to use, spread evenly over the split")
+    add_device_argument(p)
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    n = export_point_cloud(args.model, args.out, scene=args.scene, max_frames=args.max_frames, device=args.device,
+                           split=args.split)
+    print(f"wrote {args.out} ({n} points)")
+    return 0

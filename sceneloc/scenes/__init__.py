@@ -1,0 +1,1 @@
+"""Scenes: the 7-Scenes reader and the synthetic room renderer."""

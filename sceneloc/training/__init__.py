@@ -1,0 +1,1 @@
+"""The train stage: training views, losses, phases, feature buffer, keyframe building."""

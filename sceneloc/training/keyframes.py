@@ -1,0 +1,197 @@
+"""Building keyframes at training: which views, and the world points of their ORB corners.
+
+Where training uses depth maps, a corner's point is read from its view's depth (:func:`sceneloc.keyframes.lift`).
+Without depth (``sceneloc map`` folders, or ``--supervision none|sfm``) it is triangulated from the training
+poses: each keyframe's corners are matched with those of its nearest keyframes, kept where they fit the
+epipolar geometry of the two poses, and triangulated from all the views that agree (:func:`triangulate`).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import cv2
+import numpy as np
+import torch
+
+from sceneloc.geometry import invert_rigid, to_rigid3d
+from sceneloc.localization.keyframes import (MAX_KEYFRAMES, ORB_LEVELS, ORB_LEVELS_PHOTOS, RATIO, Keyframes, detect,
+                                             gem, lift, orb, view_distance)
+
+# the nearest other keyframes, whose corners a keyframe's corners are matched with to triangulate them. On a 5-minute
+# model of the default room, 75 keyframes, 150 test frames: 3 partners gave 44.7k points and, by an earlier version,
+# a median of 0.161 cm; 5 gave 51.0k and 0.122 cm; 8 gave 54.5k and 0.119 cm
+PARTNERS = 5
+EPIPOLAR_PX = 2.0  # at 640 px width: Sampson distance of a match under the two poses
+REPROJECTION_PX = 2.0  # at 640 px width: a triangulated point must reproject this close in every view it uses
+MIN_ANGLE_DEG = 2.0  # rays meeting at less than this angle fix the depth too loosely
+MIN_VIEWS = 2  # the keyframe itself and at least one partner that agrees
+
+
+@dataclass
+class View:
+    """A training view as keyframes need it."""
+
+    name: str
+    load_rgb: Callable[[], np.ndarray]
+    K: np.ndarray  # of the image load_rgb gives
+    world_from_cam: np.ndarray
+    load_depth: Callable[[], np.ndarray] | None = None  # metres at the colour image's pixels, 0 = invalid
+
+
+def training_views(root: str | Path, use_depth: bool) -> tuple[list[View], bool] | None:
+    """The training views of a 7-Scenes-format scene or a ``sceneloc map`` folder (registered images), with
+    their depth maps where ``use_depth`` and every view has one, and whether they are a photo collection (a map
+    folder) rather than video; None for anything else."""
+    from sceneloc.scenes.sevenscenes import is_scene_folder, load_scene, read_color
+
+    root = Path(root)
+    if is_scene_folder(root):
+        scene = load_scene(root)
+        depth = use_depth and bool(scene.train) and all(f.depth_path is not None for f in scene.train)
+        return [View(f.name, lambda f=f: scene.load_color(f), scene.K, f.world_from_cam,
+                     (lambda f=f: scene.load_depth(f)) if depth else None) for f in scene.train], False
+    if (root / "map.json").is_file():
+        from sceneloc.mapping.build import load_map
+
+        m = load_map(root)
+        return [View(im.name, lambda im=im: read_color(im.path), im.K, np.linalg.inv(im.cam_from_world))
+                for im in m.images if im.registered], True
+    return None
+
+
+@torch.no_grad()
+def build_keyframes(root, encoder: torch.nn.Module, net_K: np.ndarray, max_keyframes: int = MAX_KEYFRAMES,
+                    progress: bool = True, use_depth: bool = True) -> Keyframes | None:
+    """Keyframes from up to ``max_keyframes`` evenly spaced training views of ``root``, or None where there are
+    no views (or fewer than two to triangulate from, or no corner with a point).
+
+    ``encoder`` (BatchNorm folded, eval mode) gives the global descriptors at the network's scale ``net_K``,
+    as :func:`sceneloc.model.predict_query` does for a query. Points come from the depth maps where
+    ``use_depth`` and the views have them, else by :func:`triangulate`; ``Keyframes.lift`` says which. ORB
+    looks at one scale in video (7-Scenes-format scenes), at ``ORB_LEVELS_PHOTOS`` in photo collections.
+    """
+    from tqdm import tqdm
+
+    from sceneloc.network.model import resize_for_network, to_network_input
+
+    found = training_views(root, use_depth) if max_keyframes > 0 else None
+    if not found or not found[0]:
+        return None
+    views, photos = found
+    depth = views[0].load_depth is not None
+    if not depth and len(views) < 2:
+        return None
+    # every n-th view, not farthest-point sampling over the poses: queries come from where the camera went, and
+    # farthest-point picks the odd outlying views (75 keyframes, 5-minute model, default room: median 0.074 cm
+    # against 0.065)
+    idx = np.unique(np.linspace(0, len(views) - 1, min(max_keyframes, len(views))).round().astype(int))
+    device = next(encoder.parameters()).device
+    levels = ORB_LEVELS_PHOTOS if photos else ORB_LEVELS
+    det = orb(levels=levels)
+    picked, corners, detected, gems = [views[i] for i in idx], [], [], []
+    for v in tqdm(picked, desc="train: keyframes", unit="view", disable=not progress):
+        rgb = v.load_rgb()
+        uv, des = detect(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY), det)
+        if depth:
+            xyz, ok = lift(uv, v.load_depth(), v.K, v.world_from_cam)
+            corners.append((des[ok], xyz[ok]))
+        else:
+            detected.append((uv, des, rgb.shape[1]))
+        x = to_network_input(resize_for_network(rgb, v.K, net_K)).to(device)
+        gems.append(gem(encoder(x.contiguous(memory_format=torch.channels_last))))
+    if not depth:
+        corners = triangulate(picked, detected)
+    offsets = np.cumsum([0] + [len(d) for d, _ in corners]).astype(np.int64)
+    if offsets[-1] == 0:
+        return None
+    return Keyframes([v.name for v in picked], np.array([v.world_from_cam for v in picked]), offsets,
+                     np.concatenate([d for d, _ in corners]).reshape(-1, 32),
+                     np.concatenate([p for _, p in corners]).reshape(-1, 3).astype(np.float32),
+                     np.array(gems, np.float32), "depth" if depth else "triangulation", levels)
+
+
+def triangulate(views: list[View], corners: list[tuple[np.ndarray, np.ndarray, int]]
+                ) -> list[tuple[np.ndarray, np.ndarray]]:
+    """(descriptors, world points) of the corners that triangulate, for each of the keyframes ``views``, from
+    their ``corners`` = (uv, descriptors, image width).
+
+    A keyframe's corner is matched (ratio test) with the corners of the ``PARTNERS`` other keyframes nearest it
+    by :func:`view_distance` (keyframes, not all training views: the next views of a video are too close for a
+    baseline). A match counts where its Sampson distance (pycolmap) under the two poses is within
+    ``EPIPOLAR_PX``. The point is pycolmap's multi-view triangulation from the corner and all its counted
+    matches; views where it lies behind the camera or reprojects farther than ``REPROJECTION_PX`` are dropped
+    and it is triangulated again from the rest, and it is kept where ``MIN_VIEWS`` views agree and two of their
+    rays meet at ``MIN_ANGLE_DEG`` or more.
+    """
+    poses = np.array([v.world_from_cam for v in views])
+    cam_from_world = [invert_rigid(p) for p in poses]
+    rays = []
+    for v, (uv, _, _) in zip(views, corners):
+        r = np.c_[uv, np.ones(len(uv))] @ np.linalg.inv(v.K).T
+        rays.append(r / np.linalg.norm(r, axis=1, keepdims=True))
+    matcher = cv2.BFMatcher(cv2.NORM_HAMMING)
+    out = []
+    for i, (uv_i, des_i, width) in enumerate(corners):
+        obs: list[list[tuple[int, int]]] = [[] for _ in range(len(uv_i))]  # (view, corner) per corner
+        for j in [int(j) for j in np.argsort(view_distance(poses, poses[i])) if j != i][:PARTNERS]:
+            uv_j, des_j, _ = corners[j]
+            if len(des_i) < 2 or len(des_j) < 2:
+                continue
+            good = [m[0] for m in matcher.knnMatch(des_i, des_j, k=2)
+                    if len(m) == 2 and m[0].distance < RATIO * m[1].distance]
+            if not good:
+                continue
+            a = np.array([m.queryIdx for m in good])
+            b = np.array([m.trainIdx for m in good])
+            d = _sampson_px(uv_i[a], uv_j[b], views[i].K, views[j].K, cam_from_world[j] @ poses[i])
+            ok = d < EPIPOLAR_PX * width / 640.0
+            for qa, tb in zip(a[ok], b[ok]):
+                obs[qa].append((j, int(tb)))
+        keep, xyz = [], []
+        for a, seen in enumerate(obs):
+            if len(seen) + 1 < MIN_VIEWS:
+                continue
+            X = _triangulate_one([(i, a)] + seen, corners, rays, views, cam_from_world, REPROJECTION_PX * width / 640.0)
+            if X is not None:
+                keep.append(a)
+                xyz.append(X)
+        out.append((des_i[keep].reshape(-1, 32), np.array(xyz, np.float64).reshape(-1, 3)))
+    return out
+
+
+def _sampson_px(uv1: np.ndarray, uv2: np.ndarray, K1: np.ndarray, K2: np.ndarray,
+                cam2_from_cam1: np.ndarray) -> np.ndarray:
+    """Sampson distances (px) of matches uv1 <-> uv2 under the fundamental matrix of the two views' relative pose."""
+    import pycolmap
+
+    E = pycolmap.essential_matrix_from_pose(to_rigid3d(cam2_from_cam1))
+    F = np.linalg.inv(K2).T @ E @ np.linalg.inv(K1)
+    return np.sqrt(np.asarray(pycolmap.compute_squared_sampson_error(uv1, uv2, F)))
+
+
+def _triangulate_one(obs: list[tuple[int, int]], corners, rays, views: list[View], cam_from_world: list[np.ndarray],
+                     max_px: float) -> np.ndarray | None:
+    """The world point of observations (view, corner), or None where it fails a check of :func:`triangulate`."""
+    import pycolmap
+
+    for _ in range(2):  # once with all views, once more without those that disagree
+        X = pycolmap.triangulate_multi_view_point([cam_from_world[k][:3] for k, _ in obs],
+                                                  np.array([rays[k][c] for k, c in obs]))
+        if X is None:
+            return None
+        X = np.asarray(X, np.float64).reshape(3)
+        Xc = np.array([cam_from_world[k][:3] @ np.r_[X, 1.0] for k, _ in obs])
+        err = np.array([np.linalg.norm((views[k].K @ x)[:2] / x[2] - corners[k][0][c]) if x[2] > 0 else np.inf
+                        for (k, c), x in zip(obs, Xc)])
+        agree = err <= max_px
+        if agree.all():
+            break
+        obs = [o for o, a in zip(obs, agree) if a]
+        if len(obs) < MIN_VIEWS:
+            return None
+    else:
+        return None
+    dirs = np.array([cam_from_world[k][:3, :3].T @ (x / np.linalg.norm(x)) for (k, _), x in zip(obs, Xc)])  # world axes
+    return X if np.degrees(np.arccos(np.clip((dirs @ dirs.T).min(), -1, 1))) >= MIN_ANGLE_DEG else None

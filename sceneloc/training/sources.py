@@ -1,0 +1,80 @@
+"""Training views from a ``sceneloc map`` folder: registered images, their poses, and SfM points with tracks."""
+from __future__ import annotations
+
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+from sceneloc.scenes.sevenscenes import read_color
+from sceneloc.errors import InputError
+from sceneloc.geometry import scale_intrinsics
+from sceneloc.training.trainset import SPARSE_CELL, TrainingSet, training_size
+
+
+def from_map_folder(root: Path, supervision: str = "auto", scale: float | None = 1.0, target_width: int = 320,
+                    progress: bool = True) -> TrainingSet:
+    """Registered images of a map, resized to one size; SfM points rasterised per view, tracks kept."""
+    from sceneloc.mapping.build import load_map
+
+    m = load_map(root)
+    regs = [i for i, im in enumerate(m.images) if im.registered]
+    if len(regs) < 2:
+        raise InputError(f"{root}: the map has {len(regs)} registered images; training needs at least 2")
+    if supervision == "auto":
+        supervision = "sfm" if len(m.xyz) else "none"
+    if supervision == "depth":
+        raise InputError(f"{root}: a map folder has no depth maps; use --supervision sfm or none "
+                         "(or train on the 7-Scenes scene itself)")
+    first = m.images[regs[0]]
+    W, H = training_size(first.width, first.height, scale, target_width)
+
+    def load(i):
+        im = m.images[i]
+        rgb = read_color(im.path)
+        g = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
+        if (g.shape[1], g.shape[0]) != (im.width, im.height):
+            raise InputError(f"{im.path}: image is {g.shape[1]}x{g.shape[0]}, its camera in map.json "
+                             f"{im.width}x{im.height}")
+        if (g.shape[1], g.shape[0]) != (W, H):
+            g = cv2.resize(g, (W, H), interpolation=cv2.INTER_AREA)
+        return g, scale_intrinsics(im.K, W / im.width, H / im.height)
+
+    with ThreadPoolExecutor(2) as pool:
+        loaded = list(tqdm(pool.map(load, regs), total=len(regs), desc="train: loading views", unit="view",
+                           disable=not progress))
+    frame_of = {img_idx: f for f, img_idx in enumerate(regs)}
+    row_of = m.point_index()
+    h, w = H // SPARSE_CELL + 1, W // SPARSE_CELL + 1
+    sparse_xyz = np.full((len(regs), h, w, 3), np.nan, np.float32)
+    sparse_id = np.full((len(regs), h, w), -1, np.int32)
+    Ks = np.stack([K for _, K in loaded])
+    for f, i in enumerate(regs):
+        im = m.images[i]
+        sx, sy = Ks[f][0, 0] / im.K[0, 0], Ks[f][1, 1] / im.K[1, 1]
+        rows = np.array([row_of[int(p)] for p in im.point_ids], np.int64)
+        if not len(rows):
+            continue
+        u = np.clip((im.keypoints_xy[:, 0] * sx / SPARSE_CELL).astype(int), 0, w - 1)
+        v = np.clip((im.keypoints_xy[:, 1] * sy / SPARSE_CELL).astype(int), 0, h - 1)
+        sparse_xyz[f][v, u] = m.xyz[rows]
+        sparse_id[f][v, u] = rows
+    # tracks as CSR over point rows: for each point its views (training frame index) and pixel there
+    obs_frame, obs_uv, ptr = [], [], [0]
+    for track in m.tracks:
+        for img_idx, obs_idx in track:
+            f = frame_of.get(int(img_idx))
+            if f is None:
+                continue
+            im = m.images[int(img_idx)]
+            obs_frame.append(f)
+            obs_uv.append(im.keypoints_xy[int(obs_idx)] * [Ks[f][0, 0] / im.K[0, 0], Ks[f][1, 1] / im.K[1, 1]])
+        ptr.append(len(obs_frame))
+    tracks = {"ptr": np.array(ptr, np.int64), "frame": np.array(obs_frame, np.int64),
+              "uv": np.array(obs_uv, np.float64).reshape(-1, 2)}
+    return TrainingSet(images=[g for g, _ in loaded], Ks=Ks,
+                       cam_from_world=np.stack([m.images[i].cam_from_world for i in regs]),
+                       names=[m.images[i].name for i in regs], supervision=supervision,
+                       sparse_xyz=sparse_xyz, sparse_id=sparse_id, tracks=tracks)

@@ -1,0 +1,514 @@
+"""``sceneloc train``: fit a scene coordinate regressor to one scene.
+
+Two phases share the budget. End to end: every step mixes crops from many training views (the lesson of
+ACE: batches from one view barely move a per-scene network); each crop is a random scale/rotation/brightness
+warp of a training image, and every output cell keeps the source pixel it stands for, so the losses use the
+source camera and pose unchanged. Head only: the encoder is frozen and the head trains on a shuffled buffer of
+its features from all views (``sceneloc/buffer.py``), which is several times more steps per CPU-minute.
+With the pretrained encoder (``finetune``), an optional first head-only phase on the pretrained features
+(``head_warmup``) gives the end-to-end phase a head that already points the right way (linear probe, then
+fine-tune).
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from sceneloc import __version__
+from sceneloc.files import atomic_path
+from sceneloc.errors import InputError
+from sceneloc.network.encoders import ENCODERS, FROM_PRETRAINED, FROZEN, fit_batchnorm, pretrained_encoder
+from sceneloc.localization.keyframes import MAX_KEYFRAMES
+from sceneloc.training.losses import (angle_error_px, angle_error_world_px, coord_error_px, robust, tau_schedule,
+                                      world_rays)
+from sceneloc.network.model import (OUTPUT_STRIDE, SceneCoordNet, arch_kwargs, autocast, cpu_has_fast_bf16,
+                                    encoder_arch, fuse_conv_bn, normalise_gray, pick_device, save_model)
+from sceneloc.training.trainset import TrainingSet, load_training_set
+from sceneloc.training.warp import map_points, warp_to, with_tilt
+
+ARCH = {"name": "sceneloc-fcn", "version": 1, "encoder": "scratch", "encoder_width": 16, "channels": 256,
+        "head_hidden": 256, "encoder_last_kernel": 3, "encoder_mid_channels": 256}
+
+
+@dataclass
+class TrainConfig:
+    minutes: float | None = 10.0
+    iterations: int | None = None
+    supervision: str = "auto"  # auto | depth | sfm | none
+    batch: int = 8  # crops per step, each from another view
+    crop: int = 128  # crop side in pixels at training resolution
+    scale: float | None = None  # training resolution relative to the images; None: ~320 px wide on a CPU, 640 on CUDA
+    lr: float = 2e-3
+    tau_end_px: float = 2.0  # final soft-clamp threshold, pixels at 640 width
+    # 3D-target weight: 1 until `coord_handover` of each phase, then linearly down to `coord_weight_end`. Handing
+    # over early and fully to the angle loss measured 84% within 5cm/5deg against 74% for (0.5, 0.2) (README)
+    coord_handover: float = 0.2
+    coord_weight_end: float = 0.0
+    prior_depth_m: float | None = None  # poses-only warm start: a point this far along each ray
+    encoder: str = "finetune"  # finetune | pretrained | scratch | random (sceneloc/encoders.py)
+    head_fraction: float = 0.5  # share of the budget for head-only training (scratch; frozen encoders: all of it)
+    # finetune: share for the head alone on the pretrained features first (linear probe, then fine-tune). At 5
+    # minutes on the default room 0.1 measured 92.7% and 94.7% (seeds 0, 1) within 5cm/5deg, 0.2 90.7%, 0 88.7%.
+    # Not with --supervision none: there the warm-up head only learns the constant-depth prior, and at 10 minutes
+    # poses only measured 76.7% with it, 83.3% without
+    head_warmup: float = 0.1
+    # buffer cells per head step, drawn from all views. The head phase is compute-bound on a CPU, and more, smaller
+    # steps learn more in its time: 5 minutes of it after the same warm-up and end-to-end phases (the default room,
+    # 300 test frames, 2 threads, no AMX) gave 83.0% within 5cm/5deg with 4096 cells (3360 steps), 86.3% with 2048,
+    # 90.3% with 1024, 92.3% with 512 (18787 steps; median 1.44 cm) and 95.0% with 256 (median 1.79 cm)
+    head_batch: int = 512
+    head_hidden: int = 256  # width of the head's 1x1 convolutions
+    head_lr: float = 3e-3
+    # copies of every view in the buffer (the first unaugmented); None: 2 on CUDA or a CPU with native bf16, else 1.
+    # Without native bf16 (5 min, one thread, default room) one pass measured 15.3% and 13.3% (seeds 0, 1) within
+    # 5cm/5deg against 6.7% for two: the second pass costs head steps the short budget needs
+    buffer_passes: int | None = None
+    # at most this share of a head phase's time budget goes to building its buffer (views in random order):
+    # without fast bf16 a full buffer costs ~100 s on one CPU thread, more than a short warm-up's budget
+    buffer_max_share: float = 0.5
+    # training views kept as keyframes for precise queries (sceneloc/keyframes.py): ORB features lifted with
+    # their depth maps, or triangulated from the training poses without depth supervision; 0: none
+    keyframes: int = MAX_KEYFRAMES
+    tilt_deg: float = 0.0  # perspective augmentation (end to end and the buffer's augmented passes), degrees
+    checkpoint_minutes: float = 2.0
+    threads: int | None = None  # torch CPU threads (default: torch's; 1 is far faster on a busy machine)
+    seed: int = 0
+
+
+@dataclass
+class TrainResult:
+    model_path: Path
+    iterations: int
+    seconds: float
+    final_loss: float
+    inlier_fraction: float  # of output cells within 10 px (640 scale) in the last steps
+    bytes: int
+    supervision: str
+    phase_steps: list[int]  # steps of the head warm-up, the end-to-end phase and the head on the buffer
+
+
+# --- batches ---------------------------------------------------------------------------------------
+
+def _crop_affine(rng, W, H, crop, scale_range=(2 / 3, 3 / 2), max_rot_deg=15.0) -> np.ndarray:
+    """2x3 A mapping crop pixels to source pixels (COLMAP convention both sides)."""
+    s = math.exp(rng.uniform(math.log(scale_range[0]), math.log(scale_range[1])))  # zoom of the crop
+    a = math.radians(rng.uniform(-max_rot_deg, max_rot_deg))
+    c, si = math.cos(a) / s, math.sin(a) / s
+    L = np.array([[c, -si], [si, c]])
+    half = crop / 2
+    reach = np.abs(L).sum(1) * half  # keep most of the crop inside the image
+    cx = rng.uniform(min(reach[0], W / 2), max(W - reach[0], W / 2))
+    cy = rng.uniform(min(reach[1], H / 2), max(H - reach[1], H / 2))
+    return np.hstack([L, (np.array([cx, cy]) - L @ [half, half])[:, None]])
+
+
+def make_batch(ts: TrainingSet, rng: np.random.Generator, batch: int, crop: int, augment: bool = True,
+               gain_range=(0.9, 1.1), offset: float = 8.0, tilt_deg: float = 0.0):
+    """Warped crops (b, 1, crop, crop) and, per output cell, its frame, source pixel and 3D target.
+
+    ``tilt_deg`` > 0 adds a perspective warp (:func:`tilt_homography`) to the augmentation."""
+    idx = rng.choice(len(ts.images), size=batch, replace=len(ts.images) < batch)
+    H, W = ts.images[0].shape
+    imgs = np.empty((batch, crop, crop), np.float32)
+    g = crop // OUTPUT_STRIDE
+    cells = (np.stack(np.meshgrid(np.arange(g), np.arange(g)), -1).reshape(-1, 2) * OUTPUT_STRIDE
+             + OUTPUT_STRIDE / 2).astype(np.float64)
+    uv_src = np.empty((batch, g * g, 2))
+    for b, i in enumerate(idx):
+        A = _crop_affine(rng, W, H, crop) if augment else np.array([[1.0, 0, rng.uniform(0, max(0, W - crop))],
+                                                                      [0, 1.0, rng.uniform(0, max(0, H - crop))]])
+        if augment:
+            A = with_tilt(A, rng, ts.Ks[i], tilt_deg)
+        warped = warp_to(ts.images[i], A, (crop, crop))
+        if augment:  # mild: strong jitter removed the intensity cue and stalled short runs (benchmarks/bench_train.py)
+            warped = warped * rng.uniform(*gain_range) + rng.uniform(-offset, offset)
+        imgs[b] = normalise_gray(warped)
+        uv_src[b] = map_points(A, cells)
+    frame = np.repeat(idx, g * g)
+    uv = uv_src.reshape(-1, 2)
+    inside = (uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H)
+    target, depth = ts.targets_at(frame, uv)
+    return imgs, frame, uv, target, depth, inside
+
+
+# --- training --------------------------------------------------------------------------------------
+
+def _scene_normalisation(ts: TrainingSet) -> tuple[np.ndarray, float]:
+    pts = ts.sample_points(20000)
+    if len(pts) < 100:  # poses only: centre on the cameras, scale of a room
+        c = ts.centers.mean(0)
+        return c, float(max(1.0, np.linalg.norm(ts.centers - c, axis=1).mean() + 1.0))
+    c = np.median(pts, 0)
+    return c, float(np.linalg.norm(pts - c, axis=1).mean())
+
+
+def _atomic_torch_save(obj, path: Path) -> None:
+    with atomic_path(path) as tmp:
+        torch.save(obj, tmp)
+
+
+def checkpoint_path(model_path: Path) -> Path:
+    return model_path.with_name(model_path.name + ".ckpt")
+
+
+@dataclass
+class Cells:
+    """Output cells as the losses see them: one row per cell, tensors on the training device."""
+    centre: torch.Tensor  # (n, 3) camera centre of the cell's view, world
+    ray: torch.Tensor  # (n, 3) unit viewing direction of its source pixel, world
+    ray_length: torch.Tensor  # (n,) |K^-1 [u, v, 1]|: camera depth d lies d * ray_length along the ray
+    focal: torch.Tensor  # (n,) pixels
+    target: torch.Tensor  # (n, 3) world target, NaN where none
+    depth: torch.Tensor  # (n,) camera depth of the target (1 where none)
+    frame: np.ndarray  # (n,) view index, for multi-view track lookups
+    uv: np.ndarray  # (n, 2) source pixel
+
+    def take(self, idx: np.ndarray) -> "Cells":
+        i = torch.from_numpy(idx).to(self.centre.device)
+        return Cells(self.centre[i], self.ray[i], self.ray_length[i], self.focal[i], self.target[i], self.depth[i],
+                     self.frame[idx], self.uv[idx])
+
+
+def make_cells(frame: np.ndarray, uv: np.ndarray, target: np.ndarray, depth: np.ndarray, tens, dev) -> Cells:
+    """:class:`Cells` of source pixels ``uv`` in views ``frame``, with ``tens`` = the views' camera tensors."""
+    f_idx = torch.from_numpy(frame).to(dev)
+    R, t, Kinv, focal = (a[f_idx] for a in tens)
+    centre, ray, length = world_rays(torch.from_numpy(uv).float().to(dev), R, t, Kinv)
+    return Cells(centre, ray, length, focal, torch.from_numpy(target).float().to(dev),
+                 torch.from_numpy(depth).float().to(dev), frame, uv)
+
+
+def scene_loss(xyz, cells: Cells, ts: TrainingSet, tens, p: float, state: dict, cfg: TrainConfig, px: float,
+               prior_depth: float, rng, dev) -> tuple[torch.Tensor, torch.Tensor, float]:
+    """The training loss of predicted coordinates (n, 3) for ``cells``.
+
+    Returns (loss, angle errors of the cells in px, soft-clamp threshold used).
+    """
+    ang = angle_error_world_px(xyz, cells.centre, cells.ray, cells.focal)
+    if state.get("tau_start") is None:
+        state["tau_start"] = float(np.clip(ang.median().item(), 50 * px, 1000 * px))
+    # the clamp follows the schedule but never drops below the batch's median error: a threshold far below
+    # the errors leaves no gradient (tanh saturates), which stalls short CPU runs
+    tau = max(tau_schedule(p, state["tau_start"], cfg.tau_end_px * px), float(ang.detach().median()))
+    loss = robust(ang, tau).mean()
+    mv = ts.track_views(cells.frame, cells.uv, rng)
+    if mv is not None:  # multi-view: the same SfM point's angle in another view
+        idx, f2 = torch.from_numpy(mv[0]).to(dev), torch.from_numpy(mv[1]).to(dev)
+        e_mv = angle_error_px(xyz[idx], torch.from_numpy(mv[2]).float().to(dev), *(a[f2] for a in tens))
+        loss = loss + robust(e_mv, max(tau, float(e_mv.detach().median()))).mean()
+    if ts.supervision in ("depth", "sfm"):
+        has = torch.isfinite(cells.target[:, 0])
+        # hand over to the angle loss: weight 1 until `coord_handover` of the phase, then linearly to `coord_weight_end`
+        h = cfg.coord_handover
+        w3d = 1.0 if p < h else 1.0 - (1.0 - cfg.coord_weight_end) * (p - h) / max(1e-9, 1.0 - h)
+        e3d = coord_error_px(xyz[has], cells.target[has], cells.depth[has], cells.focal[has])
+        if len(e3d):
+            loss = loss + w3d * e3d.mean()  # L1-like: a constant pull however far off
+    elif ts.supervision == "none" and p < 0.15:  # warm start: a constant-depth point along each ray (DSAC*)
+        prior = cells.centre + cells.ray * (prior_depth * cells.ray_length)[:, None]
+        e0 = coord_error_px(xyz, prior, torch.full_like(cells.focal, prior_depth), cells.focal)
+        loss = loss + (1 - p / 0.15) * robust(e0, 1000 * px).mean()
+    return loss, ang, tau
+
+
+def new_state(kinds, phase: int = 0) -> dict:
+    """Fresh progress of a training whose phases are ``kinds``, starting at ``phase`` (checkpointed as is)."""
+    return {"phase": phase, "step": 0, "elapsed": 0.0, "tau_start": None, "phase_step": 0, "phase_elapsed": 0.0,
+            "phases": list(kinds), "phase_steps": [0] * len(kinds)}
+
+
+def phase_context(ts: TrainingSet, cfg: TrainConfig, dev: torch.device) -> dict:
+    """What every phase's steps read: the views, their cameras on ``dev``, the config and the loss's scales."""
+    return {"ts": ts, "tens": ts.camera_tensors(dev), "cfg": cfg, "px": ts.images[0].shape[1] / 640.0, "dev": dev,
+            "prior_depth": cfg.prior_depth_m or ts.typical_depth()}
+
+
+def train(scene: str | Path, model_path: str | Path, minutes: float | None = 10.0, iterations: int | None = None,
+          supervision: str = "auto", device: str = "auto", resume: bool = False, seed: int = 0,
+          progress: bool = True, **options) -> TrainResult:
+    """Train a model for one scene and write it to ``model_path`` (atomically).
+
+    ``scene`` is a 7-Scenes-format scene (its training split) or a ``sceneloc map`` output folder.
+    Phases share the budget (``minutes`` and/or ``iterations``, whichever ends first): for ``finetune``
+    optionally the head alone on the pretrained features (``head_warmup`` of the budget), the whole network
+    end to end on crops from many views, then (``head_fraction`` of the budget) the head alone on a shuffled
+    buffer of frozen encoder features from all views. Each phase's schedule (learning rate, threshold)
+    follows its share, so the model at the end is the one to keep. A checkpoint is written every
+    ``checkpoint_minutes`` next to the model (and on Ctrl-C); ``resume=True`` continues from it.
+    """
+    threads_before = torch.get_num_threads()
+    try:
+        return _train(scene, model_path, minutes, iterations, supervision, device, resume, seed, progress, **options)
+    finally:  # ``threads`` is for this training only: the caller's queries afterwards get their own setting
+        torch.set_num_threads(threads_before)
+
+
+def _train(scene, model_path, minutes, iterations, supervision, device, resume, seed, progress, **options) -> TrainResult:
+    cfg = TrainConfig(minutes=minutes, iterations=iterations, supervision=supervision, seed=seed, **options)
+    if cfg.minutes is None and cfg.iterations is None:
+        raise InputError("train: give --minutes or --iterations")
+    if cfg.encoder not in ENCODERS:
+        raise InputError(f"train: --encoder {cfg.encoder}: unknown (one of {', '.join(ENCODERS)})")
+    if cfg.encoder in FROZEN:
+        cfg.head_fraction = 1.0
+    elif not 0.0 <= cfg.head_fraction < 1.0:
+        raise InputError(f"train: head_fraction must be in [0, 1), got {cfg.head_fraction}")
+    warmup = cfg.head_warmup if cfg.encoder in FROM_PRETRAINED and cfg.encoder not in FROZEN else 0.0
+    if not (0.0 <= warmup and warmup + cfg.head_fraction < 1.0) and cfg.encoder not in FROZEN:
+        raise InputError(f"train: head_warmup + head_fraction must be below 1, got {warmup} + {cfg.head_fraction}")
+    model_path = Path(model_path)
+    dev = pick_device(device)
+    if cfg.buffer_passes is None:
+        cfg.buffer_passes = 2 if dev.type == "cuda" or cpu_has_fast_bf16() else 1
+    torch.manual_seed(cfg.seed)
+    if dev.type == "cpu" and cfg.threads:  # otherwise torch's default: OMP_NUM_THREADS, else all cores
+        torch.set_num_threads(cfg.threads)
+    if cfg.crop % OUTPUT_STRIDE:
+        raise InputError(f"train: --crop must be a multiple of {OUTPUT_STRIDE}, got {cfg.crop}")
+    arch = dict(ARCH, encoder=cfg.encoder, head_hidden=cfg.head_hidden)
+    if cfg.encoder in FROM_PRETRAINED:
+        encoder, arch["encoder_hash"], enc_meta = pretrained_encoder()
+        arch.update(encoder_arch(enc_meta))  # the network is built around the file's encoder
+    # on a CPU, about 320 px wide (half of 640x480) buys four times the views per minute; the pretrained
+    # encoder learned its features at that scale (320x240, f = 262.5 px), so it keeps 320 on CUDA too
+    ts = load_training_set(scene, supervision=cfg.supervision, scale=cfg.scale,
+                           target_width=320 if dev.type == "cpu" or cfg.encoder in FROM_PRETRAINED else 640,
+                           progress=progress)
+    center, scale = _scene_normalisation(ts)
+    net = SceneCoordNet(center=center, scale=scale, **arch_kwargs(arch))
+    if cfg.encoder in FROM_PRETRAINED:
+        net.encoder.load_state_dict(encoder.state_dict())
+    elif cfg.encoder == "random":
+        fit_batchnorm(net.encoder, ts.images, torch.device("cpu"), seed=cfg.seed)
+    net.to(dev).to(memory_format=torch.channels_last)
+    # head warm-up on the pretrained features (finetune only), end to end, then the head on the tuned features
+    kinds = ("head", "e2e", "head")
+    if ts.supervision == "none":
+        warmup = 0.0
+    shares = (warmup, 1.0 - cfg.head_fraction - warmup, cfg.head_fraction)
+    state = new_state(kinds)
+    ckpt = checkpoint_path(model_path)
+    saved = None
+    if resume:
+        if not ckpt.exists():
+            raise InputError(f"{ckpt}: no checkpoint to resume from")
+        saved = torch.load(ckpt, map_location="cpu", weights_only=True)
+        if saved.get("state", {}).get("phases") != list(kinds):
+            raise InputError(f"{ckpt}: a checkpoint of an older sceneloc version; train again without --resume")
+        net.load_state_dict(saved["net"])
+        state = saved["state"]
+    state.setdefault("phase_steps", [0] * len(kinds))  # checkpoints from before phase_steps lack it
+    W, H = ts.images[0].shape[1], ts.images[0].shape[0]
+    ctx = phase_context(ts, cfg, dev)
+    ctx["scene"] = scene
+    recent: dict = {"loss": [], "inl": []}
+    for phase in range(len(kinds)):
+        if phase < state["phase"] or shares[phase] == 0:
+            continue
+        if phase > state["phase"]:
+            state.update(phase=phase, phase_step=0, phase_elapsed=0.0, tau_start=None)
+            saved = None
+        budget_s = cfg.minutes * 60 * shares[phase] if cfg.minutes is not None else None
+        its = max(1, round(cfg.iterations * shares[phase])) if cfg.iterations is not None else None
+        _run_phase(kinds[phase], phase, net, ctx, state, budget_s, its, ckpt, saved, recent, progress)
+    meta = {"arch": arch, "sceneloc_version": __version__, "scene": str(Path(scene).resolve()),
+            "train_size": [W, H], "K": ts.reference_K().tolist(), "center": center.tolist(), "scale": scale,
+            "supervision": ts.supervision,
+            "training": {"iterations": state["step"], "seconds": round(state["elapsed"], 1), "batch": cfg.batch,
+                         "crop": cfg.crop, "head_fraction": cfg.head_fraction, "head_warmup": warmup, "head_batch": cfg.head_batch,
+                         "buffer_passes": cfg.buffer_passes, "tilt_deg": cfg.tilt_deg,
+                         # steps per phase (head warm-up, end to end, head on buffer): on a shared machine a time
+                         # budget buys a varying number of them, which explains most of the run-to-run spread
+                         "phase_steps": list(state["phase_steps"]),
+                         "frames": len(ts.images), "final_loss": float(np.mean(recent["loss"])),
+                         "inlier_fraction_10px": float(np.mean(recent["inl"])), "device": str(dev), "seed": cfg.seed}}
+    if state.get("int8"):  # activation ranges for int8 queries on a CPU (sceneloc/int8.py)
+        meta["int8"] = state["int8"]
+    if "keyframes" not in ctx:  # no head phase ran last (head_fraction 0)
+        _add_keyframes(ctx, net, progress)
+    keyframes = ctx["keyframes"]
+    if keyframes is not None:
+        meta["keyframes"] = {"count": len(keyframes), "points": int(keyframes.offsets[-1]),
+                             "seconds": ctx["keyframe_seconds"], "lift": keyframes.lift}
+    nbytes = save_model(model_path, net.eval(), meta, keyframes=keyframes)
+    ckpt.unlink(missing_ok=True)
+    return TrainResult(model_path=model_path, iterations=state["step"], seconds=state["elapsed"],
+                       final_loss=float(np.mean(recent["loss"])), inlier_fraction=float(np.mean(recent["inl"])),
+                       bytes=nbytes, supervision=ts.supervision, phase_steps=list(state["phase_steps"]))
+
+
+def _run_phase(kind: str, phase: int, net: SceneCoordNet, ctx: dict, state: dict, budget_s, its, ckpt: Path, saved,
+               recent: dict, progress: bool) -> None:
+    """One phase: ``kind`` "e2e" = end to end on crops, "head" = head only on the feature buffer."""
+    from sceneloc.training.buffer import build_buffer, head_flat
+
+    cfg, ts, dev, px = ctx["cfg"], ctx["ts"], ctx["dev"], ctx["px"]
+    rng = np.random.default_rng(cfg.seed + 7919 * phase + state["phase_step"])
+    if kind == "e2e":
+        params, lr0 = list(net.parameters()), cfg.lr
+        net.train()
+    else:
+        t0 = time.monotonic()
+        buf = build_buffer(net.encoder, ts, dev, passes=cfg.buffer_passes, seed=cfg.seed, progress=progress,
+                           tilt_deg=cfg.tilt_deg,
+                           max_seconds=cfg.buffer_max_share * budget_s if budget_s else None)
+        if phase == len(state["phases"]) - 1:  # the encoder is final from here on
+            if "int8" not in state:
+                state["int8"] = _int8_record(net.encoder, ts)
+            if "keyframes" not in ctx:  # not checkpointed: a resumed run builds them again
+                _add_keyframes(ctx, net, progress)
+        if state["phase_step"] == 0:  # building the buffer (and calibrating) is part of the budget
+            state["elapsed"] += time.monotonic() - t0
+            state["phase_elapsed"] += time.monotonic() - t0
+        # each cell's geometry once, not per step: at 512 cells a step is small enough for that to count
+        buf_cells = make_cells(buf.frame, buf.uv, buf.target, buf.depth, ctx["tens"], dev)
+        for prm in net.encoder.parameters():
+            prm.requires_grad_(False)
+        params, lr0 = list(net.head.parameters()), cfg.head_lr
+        net.head.train()
+    # fused: one kernel for all parameters; the end-to-end step's optimiser update took 4.4 instead of 11-12 ms
+    # (2 threads, CPU without bf16)
+    opt = torch.optim.AdamW(params, lr=lr0, weight_decay=1e-4, fused=dev.type in ("cpu", "cuda"))
+    if saved is not None and "opt" in saved:
+        opt.load_state_dict(saved["opt"])
+
+    def frac() -> float:
+        fr = [state["phase_elapsed"] / budget_s] if budget_s else []
+        fr += [state["phase_step"] / its] if its else []
+        return min(1.0, max(fr))
+
+    def save_ckpt():
+        _atomic_torch_save({"net": net.state_dict(), "opt": opt.state_dict(), "state": state}, ckpt)
+
+    desc = "train: end to end" if kind == "e2e" else ("train: head warm-up" if phase == 0 else "train: head on buffer")
+    bar = tqdm(total=1000, desc=desc, disable=not progress, dynamic_ncols=True,
+               bar_format="{l_bar}{bar}| {percentage:3.0f}% [{elapsed}<{remaining}{postfix}]")
+    last_ckpt = t_prev = time.monotonic()
+    try:
+        while frac() < 1.0:
+            p = frac()
+            lr = lr0 * min(1.0, p / 0.03 + 0.05) * (0.5 * (1 + math.cos(math.pi * p)) * 0.98 + 0.02)
+            for gparam in opt.param_groups:
+                gparam["lr"] = lr
+            if kind == "e2e":
+                imgs, frame, uv, target, depth, inside = make_batch(ts, rng, cfg.batch, cfg.crop, tilt_deg=cfg.tilt_deg)
+                x = torch.from_numpy(imgs)[:, None].to(dev).contiguous(memory_format=torch.channels_last)
+                with autocast(dev):
+                    pred = net(x)
+                xyz = pred.float().permute(0, 2, 3, 1).reshape(-1, 3)[torch.from_numpy(inside).to(dev)]
+                cells = make_cells(frame[inside], uv[inside], target[inside], depth[inside], ctx["tens"], dev)
+            else:
+                sel = rng.integers(0, len(buf), cfg.head_batch)
+                cells = buf_cells.take(sel)
+                with autocast(dev):
+                    out = head_flat(net.head, buf.features[torch.from_numpy(sel)].to(dev).float())  # bf16 store
+                xyz = out.float() * net.scale + net.center.view(1, 3)
+            loss, ang, tau = scene_loss(xyz, cells, ts, ctx["tens"], p, state, cfg, px, ctx["prior_depth"], rng, dev)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            now = time.monotonic()
+            state["step"] += 1
+            state["phase_step"] += 1
+            state["elapsed"] += now - t_prev
+            state["phase_elapsed"] += now - t_prev
+            t_prev = now
+            if state["phase_step"] % 10 == 1 or not recent["loss"]:  # every 10 steps: each costs a share of a head step
+                recent["loss"] = (recent["loss"] + [loss.item()])[-50:]
+                recent["inl"] = (recent["inl"] + [(ang < 10 * px).float().mean().item()])[-50:]
+                bar.n = int(1000 * frac())
+                bar.set_postfix_str(f"it={state['phase_step']} loss={np.mean(recent['loss']):.1f} "
+                                    f"inl10px={np.mean(recent['inl']):.2f} tau={tau:.1f}px")
+            if now - last_ckpt > cfg.checkpoint_minutes * 60:
+                save_ckpt()
+                last_ckpt = now
+    except KeyboardInterrupt:
+        save_ckpt()
+        bar.close()
+        raise
+    bar.n = 1000
+    bar.close()
+    state["phase_steps"][phase] = state["phase_step"]
+    for prm in net.parameters():
+        prm.requires_grad_(True)
+
+
+def _add_keyframes(ctx: dict, net: SceneCoordNet, progress: bool) -> None:
+    """``ctx["keyframes"]`` (None where there are none) and ``ctx["keyframe_seconds"]``, from the final encoder.
+
+    Keyframes lift corners with the depth maps only where training may use them (``--supervision none`` or
+    ``sfm`` on a scene with depth maps means: do as if there were none); elsewhere they triangulate them."""
+    from sceneloc.training.keyframes import build_keyframes
+
+    cfg, ts = ctx["cfg"], ctx["ts"]
+    t0 = time.monotonic()
+    ctx["keyframes"] = None if not cfg.keyframes else build_keyframes(
+        ctx["scene"], fuse_conv_bn(net.encoder).eval(), ts.reference_K(), cfg.keyframes, progress,
+        use_depth=ts.supervision == "depth")
+    ctx["keyframe_seconds"] = round(time.monotonic() - t0, 1)
+
+
+def _int8_record(encoder: torch.nn.Module, ts: TrainingSet) -> dict | None:
+    """Activation ranges for int8 queries (:mod:`sceneloc.int8`) from evenly spaced training views."""
+    from sceneloc.network import int8
+
+    if not int8.available():
+        return None
+    idx = np.linspace(0, len(ts.images) - 1, min(int8.CALIBRATION_VIEWS, len(ts.images))).round().astype(int)
+    views = [torch.from_numpy(normalise_gray(ts.images[i]))[None, None] for i in idx]
+    return int8.calibrate(fuse_conv_bn(encoder), views)
+
+
+# --- CLI -------------------------------------------------------------------------------------------
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("train", help="train a scene coordinate regressor for one scene",
+                       description="Train a per-scene scene coordinate regressor (angle-based reprojection loss).",
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("scene", help="7-Scenes-format scene folder or `sceneloc map` output folder")
+    p.add_argument("model", help="output model file (.pt)")
+    p.add_argument("--minutes", type=float, default=None, help="time budget (10 minutes unless --iterations is given)")
+    p.add_argument("--iterations", type=int, default=None, help="iteration budget (with --minutes: first reached)")
+    p.add_argument("--supervision", default="auto", choices=["auto", "depth", "sfm", "none"],
+                   help="3D targets: depth maps, SfM points, or none (poses only); auto picks what the scene has")
+    p.add_argument("--batch", type=int, default=8, help="crops per step, each from another training view")
+    p.add_argument("--crop", type=int, default=128, help="crop side in pixels at training resolution")
+    p.add_argument("--scale", type=float, default=None,
+                   help="training resolution relative to the images (default: about 320 px wide on a CPU, 640 on CUDA)")
+    p.add_argument("--encoder", default="finetune", choices=list(ENCODERS),
+                   help="pretrained: the shipped encoder, frozen, head-only training; finetune: start from it, "
+                        "then train end to end and head only like scratch; scratch: learn the encoder for this "
+                        "scene end to end first; random: a frozen random encoder (a baseline)")
+    p.add_argument("--head-fraction", type=float, default=0.5,
+                   help="with --encoder scratch: share of the budget for training the head alone on a buffer "
+                        "of frozen encoder features")
+    p.add_argument("--head-warmup", type=float, default=0.1,
+                   help="with --encoder finetune and depth or SfM targets: share of the budget for training the "
+                        "head alone on the pretrained features before training end to end")
+    p.add_argument("--keyframes", type=int, default=MAX_KEYFRAMES,
+                   help="training views kept as keyframes for precise queries (ORB features lifted with the depth "
+                        "maps, or triangulated from the training poses without depth supervision); 0: none")
+    p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
+    p.add_argument("--threads", type=int, default=None,
+                   help="torch CPU threads (default: all cores; on a machine busy with other work 1 is much faster)")
+    p.add_argument("--resume", action="store_true", help="continue from MODEL.ckpt")
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    minutes = 10.0 if args.minutes is None and args.iterations is None else args.minutes
+    r = train(args.scene, args.model, minutes=minutes, iterations=args.iterations, supervision=args.supervision,
+              device=args.device, resume=args.resume, seed=args.seed, batch=args.batch, crop=args.crop, scale=args.scale,
+              head_fraction=args.head_fraction, head_warmup=args.head_warmup, threads=args.threads,
+              encoder=args.encoder, keyframes=args.keyframes)
+    print(f"wrote {r.model_path} ({r.bytes / 1e6:.1f} MB): {r.iterations} iterations in {r.seconds:.0f} s, "
+          f"supervision {r.supervision}, {r.inlier_fraction:.0%} of cells within 10 px at the end")
+    return 0

@@ -1,0 +1,183 @@
+"""What the trainer reads: images, cameras, poses and 3D targets of a scene's training views.
+
+Targets come from depth maps (7-Scenes or synthetic; dense) or from SfM points of a ``sceneloc map``
+folder (sparse, with tracks for the multi-view loss). Both are looked up per output cell by the source
+pixel the cell stands for, so augmentation never has to touch them.
+"""
+from __future__ import annotations
+
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from sceneloc.scenes.sevenscenes import is_scene_folder, load_scene
+from sceneloc.errors import InputError
+from sceneloc.geometry import camera_center, scale_intrinsics
+
+SPARSE_CELL = 4  # SfM points are rasterised on a grid of this many pixels
+
+
+@dataclass
+class TrainingSet:
+    images: list[np.ndarray]  # grayscale uint8 (H, W), all the same size
+    Ks: np.ndarray  # (N, 3, 3) at training resolution
+    cam_from_world: np.ndarray  # (N, 4, 4)
+    names: list[str]
+    supervision: str  # "depth" | "sfm" | "none"
+    depth_mm: np.ndarray | None = None  # (N, H, W) uint16 millimetres, 0 = invalid
+    sparse_xyz: np.ndarray | None = None  # (N, H/4, W/4, 3) float32, NaN where no point
+    sparse_id: np.ndarray | None = None  # (N, H/4, W/4) int32 row of the point (tracks), -1 where none
+    tracks: dict = field(default_factory=dict)  # ptr, frame, uv (CSR over point ids)
+
+    @property
+    def centers(self) -> np.ndarray:
+        return np.array([camera_center(T) for T in self.cam_from_world])
+
+    def reference_K(self) -> np.ndarray:
+        return self.Ks[0]
+
+    def camera_tensors(self, device) -> tuple[torch.Tensor, ...]:
+        R = torch.tensor(self.cam_from_world[:, :3, :3], dtype=torch.float32, device=device)
+        t = torch.tensor(self.cam_from_world[:, :3, 3], dtype=torch.float32, device=device)
+        Kinv = torch.tensor(np.linalg.inv(self.Ks), dtype=torch.float32, device=device)
+        focal = torch.tensor(np.sqrt(self.Ks[:, 0, 0] * self.Ks[:, 1, 1]), dtype=torch.float32, device=device)
+        return R, t, Kinv, focal
+
+    def targets_at(self, frame: np.ndarray, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """3D world targets (n, 3; NaN where none) and their camera depths (n,) at source pixels."""
+        n = len(frame)
+        target = np.full((n, 3), np.nan, np.float32)
+        depth = np.ones(n, np.float32)
+        if self.supervision == "depth":
+            _, H, W = self.depth_mm.shape
+            ui = np.clip(uv[:, 0].astype(int), 0, W - 1)
+            vi = np.clip(uv[:, 1].astype(int), 0, H - 1)
+            d = self.depth_mm[frame, vi, ui].astype(np.float32) / 1000.0
+            ok = d > 0
+            Kinv = np.linalg.inv(self.Ks[frame[ok]])
+            X = np.einsum("nij,nj->ni", Kinv, np.concatenate([uv[ok], np.ones((ok.sum(), 1))], 1)) * d[ok, None]
+            T = self.cam_from_world[frame[ok]]
+            target[ok] = np.einsum("nji,nj->ni", T[:, :3, :3], X - T[:, :3, 3])
+            depth[ok] = d[ok]
+        elif self.supervision == "sfm":
+            _, h, w = self.sparse_id.shape
+            ui = np.clip((uv[:, 0] / SPARSE_CELL).astype(int), 0, w - 1)
+            vi = np.clip((uv[:, 1] / SPARSE_CELL).astype(int), 0, h - 1)
+            target[:] = self.sparse_xyz[frame, vi, ui]
+            ok = np.isfinite(target[:, 0])
+            T = self.cam_from_world[frame[ok]]
+            depth[ok] = np.einsum("nj,nj->n", T[:, 2, :3], target[ok]) + T[:, 2, 3]
+        return target, depth
+
+    def track_views(self, frame: np.ndarray, uv: np.ndarray, rng: np.random.Generator):
+        """For cells on an SfM point: (cell index, another view of that point, its pixel there)."""
+        if self.sparse_id is None or not len(self.tracks.get("frame", ())):
+            return None
+        _, h, w = self.sparse_id.shape
+        ui = np.clip((uv[:, 0] / SPARSE_CELL).astype(int), 0, w - 1)
+        vi = np.clip((uv[:, 1] / SPARSE_CELL).astype(int), 0, h - 1)
+        rows = self.sparse_id[frame, vi, ui].astype(np.int64)
+        cells = np.nonzero(rows >= 0)[0]
+        if not len(cells):
+            return None
+        ptr = self.tracks["ptr"]
+        start, count = ptr[rows[cells]], ptr[rows[cells] + 1] - ptr[rows[cells]]
+        pick = start + (rng.random(len(cells)) * count).astype(np.int64)
+        return cells, self.tracks["frame"][pick], self.tracks["uv"][pick]
+
+    def _sample_targets(self, n: int) -> tuple[np.ndarray, np.ndarray]:
+        rng = np.random.default_rng(0)
+        H, W = self.images[0].shape
+        frame = rng.integers(0, len(self.images), n)
+        uv = np.stack([rng.uniform(0, W, n), rng.uniform(0, H, n)], 1)
+        target, depth = self.targets_at(frame, uv)
+        ok = np.isfinite(target[:, 0])
+        return target[ok].astype(np.float64), depth[ok]
+
+    def sample_points(self, n: int) -> np.ndarray:
+        """Up to n 3D target points, for the scene's centre and scale (none without supervision)."""
+        return self._sample_targets(n)[0] if self.supervision != "none" else np.zeros((0, 3))
+
+    def typical_depth(self) -> float:
+        """Median target depth; 2 m (a room) without 3D targets."""
+        if self.supervision == "none":
+            return 2.0
+        d = self._sample_targets(5000)[1]
+        return float(np.median(d)) if len(d) >= 50 else 2.0
+
+
+def training_size(width: int, height: int, scale: float | None, target_width: int) -> tuple[int, int]:
+    """Training image size: ``scale`` times the image, or (None) about ``target_width`` wide, never larger."""
+    s = min(1.0, target_width / width) if scale is None else scale
+    return max(8, int(round(width * s))), max(8, int(round(height * s)))
+
+
+def _resize(img: np.ndarray, size: tuple[int, int], interp) -> np.ndarray:
+    if (img.shape[1], img.shape[0]) == size:
+        return img
+    return cv2.resize(img, size, interpolation=interp)
+
+
+def _gray(rgb: np.ndarray) -> np.ndarray:
+    return cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
+
+
+def from_scene(root: Path, supervision: str = "auto", scale: float | None = 1.0, target_width: int = 320,
+               progress: bool = True) -> TrainingSet:
+    """Training split of a 7-Scenes-format scene."""
+    scene = load_scene(root)
+    frames = scene.train
+    if not frames:
+        raise InputError(f"{root}: the scene has no training frames (TrainSplit.txt missing or empty)")
+    has_depth = all(f.depth_path is not None for f in frames)
+    if supervision == "auto":
+        supervision = "depth" if has_depth else "none"
+    if supervision == "depth" and not has_depth:
+        missing = sum(f.depth_path is None for f in frames)
+        raise InputError(f"{root}: --supervision depth, but {missing} of {len(frames)} training frames have no depth")
+    if supervision == "sfm":
+        raise InputError(f"{root}: --supervision sfm needs a map folder: run `sceneloc map {root} MAP --poses-from {root}` "
+                         "and train on MAP")
+
+    size = training_size(scene.width, scene.height, scale, target_width)
+
+    def load(f):
+        rgb = scene.load_color(f)
+        if rgb.shape[:2] != (scene.height, scene.width):
+            raise InputError(f"{f.color_path}: image is {rgb.shape[1]}x{rgb.shape[0]}, the scene's first frame "
+                             f"{scene.width}x{scene.height}")
+        g = _resize(_gray(rgb), size, cv2.INTER_AREA)
+        if supervision != "depth":
+            return g, None
+        d = _resize(scene.load_depth(f), size, cv2.INTER_NEAREST)
+        return g, np.clip(np.round(d * 1000), 0, 65535).astype(np.uint16)
+
+    with ThreadPoolExecutor(2) as pool:
+        loaded = list(tqdm(pool.map(load, frames), total=len(frames), desc="train: loading views", unit="view",
+                           disable=not progress))
+    K = scale_intrinsics(scene.K, size[0] / scene.width, size[1] / scene.height)
+    return TrainingSet(images=[g for g, _ in loaded], Ks=np.repeat(K[None], len(frames), 0),
+                       cam_from_world=np.stack([f.cam_from_world for f in frames]), names=[f.name for f in frames],
+                       supervision=supervision,
+                       depth_mm=np.stack([d for _, d in loaded]) if supervision == "depth" else None)
+
+
+def load_training_set(source: str | Path, supervision: str = "auto", scale: float | None = 1.0,
+                      target_width: int = 320, progress: bool = True) -> TrainingSet:
+    """Training views of a scene or map folder, at ``scale`` (None: about ``target_width`` pixels wide)."""
+    source = Path(source)
+    if not source.is_dir():
+        raise InputError(f"{source}: no such folder")
+    if (source / "map.json").exists():
+        from sceneloc.training.sources import from_map_folder
+
+        return from_map_folder(source, supervision=supervision, scale=scale, target_width=target_width,
+                               progress=progress)
+    if is_scene_folder(source):
+        return from_scene(source, supervision=supervision, scale=scale, target_width=target_width, progress=progress)
+    raise InputError(f"{source}: neither a 7-Scenes-format scene nor a `sceneloc map` folder (no map.json)")
