@@ -18,11 +18,11 @@ import time
 from pathlib import Path
 
 import torch
-
 from bench_train import evaluate  # tools/ is on the path when this script runs
-from sceneloc.scenes.sevenscenes import load_scene
+
 from sceneloc.benchmark.metrics import json_safe
-from sceneloc.network.model import load_model, save_model
+from sceneloc.network.model_file import load_model, save_model
+from sceneloc.scenes.sevenscenes import load_scene
 from sceneloc.training.trainer import TrainConfig, _run_phase, new_state, phase_context, train
 from sceneloc.training.trainset import load_training_set
 

@@ -33,11 +33,12 @@ import numpy as np
 import torch
 from torch import nn
 
-from sceneloc.scenes.sevenscenes import load_scene
-from sceneloc.localization.localizer import DEFAULT_THRESHOLD_PX, threshold_for_width
 from sceneloc.benchmark.metrics import frame_errors
-from sceneloc.network.model import load_model, output_pixel_centers, to_network_input
+from sceneloc.localization.localizer import DEFAULT_THRESHOLD_PX, threshold_for_width
 from sceneloc.localization.pnp import solve_pose
+from sceneloc.network.model import output_pixel_centers, to_network_input
+from sceneloc.network.model_file import load_model
+from sceneloc.scenes.sevenscenes import load_scene
 
 
 def int8_encoder(fused_encoder: nn.Module, calibration: list[torch.Tensor], engine: str,

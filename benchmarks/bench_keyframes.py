@@ -18,12 +18,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from sceneloc.scenes.sevenscenes import load_scene
-from sceneloc.localization.keyframes import MAX_KEYFRAMES
-from sceneloc.training.keyframes import build_keyframes
-from sceneloc.localization.localizer import Localizer
 from sceneloc.benchmark.metrics import frame_errors
-from sceneloc.network.model import fuse_conv_bn, load_model, read_model_payload, write_payload
+from sceneloc.files import write_payload
+from sceneloc.localization.localizer import Localizer
+from sceneloc.network.keyframes import MAX_KEYFRAMES
+from sceneloc.network.model import fuse_conv_bn
+from sceneloc.network.model_file import load_model, read_model_payload
+from sceneloc.scenes.sevenscenes import load_scene
+from sceneloc.training.keyframes import build_keyframes
 
 
 def with_keyframes(model_path: Path, scene: Path, out: Path, count: int, lift: str = "depth") -> tuple[float, int]:

@@ -58,11 +58,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from sceneloc.scenes.sevenscenes import load_scene
 from sceneloc.geometry import backproject_depth, pose_error
 from sceneloc.localization.localizer import DEFAULT_MIN_INLIER_RATIO
-from sceneloc.network.model import OUTPUT_STRIDE, SceneCoordNet, predict_coords, save_model
 from sceneloc.localization.pnp import FLAG_NAMES, solve_pose
+from sceneloc.network.model import OUTPUT_STRIDE, SceneCoordNet
+from sceneloc.network.model_file import save_model
+from sceneloc.network.predict import predict_coords
+from sceneloc.scenes.sevenscenes import load_scene
 
 
 def gt_cells(scene, frame) -> tuple[np.ndarray, np.ndarray]:
@@ -181,7 +183,7 @@ def main(argv=None) -> int:
         model = fit_small_model(scene, Path(args.fit_out) if args.fit_out else tmp / "small.pt",
                                 iterations=args.fit_iterations)
         report["small_model_fit_s"] = round(time.perf_counter() - t0, 1)
-    from sceneloc.network.model import load_model
+    from sceneloc.network.model_file import load_model
 
     m = load_model(model, "cpu")
     for split, fr in (("test", frames), ("train", scene.train[:: max(1, len(scene.train) // args.frames)][: args.frames])):

@@ -25,12 +25,12 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 
+from sceneloc.benchmark.metrics import json_safe
 from sceneloc.benchmark.sift import SiftBaseline
-from sceneloc.scenes.sevenscenes import read_color
 from sceneloc.geometry import camera_center, pose_error
 from sceneloc.localization.localizer import Localizer
 from sceneloc.mapping.build import load_map, map_images
-from sceneloc.benchmark.metrics import json_safe
+from sceneloc.scenes.sevenscenes import read_color
 from sceneloc.training.trainer import train
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")

@@ -25,12 +25,12 @@ import pycolmap
 import torch
 
 import sceneloc.localization.pnp as pnp
-from sceneloc.geometry import cam_from_world_from_rvec_tvec, rvec_tvec_from_cam_from_world
-
-from sceneloc.scenes.sevenscenes import load_scene
-from sceneloc.localization.localizer import DEFAULT_THRESHOLD_PX, threshold_for_width
 from sceneloc.benchmark.metrics import frame_errors
-from sceneloc.network.model import load_model, predict_coords
+from sceneloc.geometry import cam_from_world_from_rvec_tvec, rvec_tvec_from_cam_from_world
+from sceneloc.localization.localizer import DEFAULT_THRESHOLD_PX, threshold_for_width
+from sceneloc.network.model_file import load_model
+from sceneloc.network.predict import predict_coords
+from sceneloc.scenes.sevenscenes import load_scene
 
 
 def loransac(uv, xyz, K, width, height, thr):

@@ -19,9 +19,9 @@ import time
 import torch
 
 from sceneloc.files import write_text_atomic
-from sceneloc.benchmark.run import environment
-from sceneloc.training.buffer import head_flat
 from sceneloc.network.model import SceneCoordNet, fuse_conv_bn
+from sceneloc.runtime import environment
+from sceneloc.training.buffer import head_flat
 
 
 def _median_ms(fn, repeats: int, warmup: int = 3) -> float:

@@ -22,11 +22,11 @@ from pathlib import Path
 
 import numpy as np
 
-from sceneloc.benchmark.run import environment
-from sceneloc.scenes.sevenscenes import load_scene
-from sceneloc.localization.localizer import Localizer
 from sceneloc.benchmark.metrics import frame_errors, json_safe, summarize
 from sceneloc.benchmark.plots import PALETTE, Axes, write_png
+from sceneloc.localization.localizer import Localizer
+from sceneloc.runtime import environment
+from sceneloc.scenes.sevenscenes import load_scene
 from sceneloc.scenes.synthetic import synth_scene
 from sceneloc.training.trainer import train
 

@@ -1,11 +1,20 @@
-"""Writing files so that a reader never sees half of one: write a temporary file beside it, then rename."""
+"""Writing files so that a reader never sees half of one (a temporary file beside it, then rename), and the
+torch payload files (models, encoders) that are read with ``weights_only=True``.
+
+torch is imported inside the payload functions: writing a map or a report needs none.
+"""
 from __future__ import annotations
 
+import io
 import os
 import tempfile
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
+
+import numpy as np
+
+from sceneloc.errors import InputError
 
 
 @contextmanager
@@ -37,3 +46,45 @@ def write_bytes_atomic(path: str | Path, data: bytes) -> None:
 
 def write_text_atomic(path: str | Path, text: str) -> None:
     write_bytes_atomic(path, text.encode("utf-8"))
+
+
+def write_payload(path: str | Path, payload: dict) -> None:
+    """torch.save a payload of tensors and plain data atomically (temporary file, then rename)."""
+    import torch
+
+    buf = io.BytesIO()
+    torch.save(payload, buf)
+    write_bytes_atomic(Path(path), buf.getvalue())
+
+
+def load_payload(path: str | Path, fmt: str, kind: str, missing: str) -> dict:
+    """A payload dict with header ``fmt``, loaded with ``weights_only=True`` (a file that would run code is
+    refused); ``kind`` names the file in errors, ``missing`` is the error for an absent file."""
+    import torch
+
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: {missing}")
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # noqa: BLE001 - any unpickling failure means "not such a file"
+        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise InputError(f"{path}: not a sceneloc {kind} file (refused to load: {first[:160]})") from None
+    if not isinstance(payload, dict) or payload.get("format") != fmt:
+        raise InputError(f"{path}: not a sceneloc {kind} file (no '{fmt}' header)")
+    return payload
+
+
+def plain(x):
+    """Metadata as plain Python types only (what weights_only loading accepts)."""
+    if isinstance(x, dict):
+        return {str(k): plain(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [plain(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    if isinstance(x, (np.floating, np.integer)):
+        return x.item()
+    if isinstance(x, str):  # str subclasses (torch.__version__) are refused by weights_only loading
+        return str(x)
+    return x

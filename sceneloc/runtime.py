@@ -1,9 +1,24 @@
-"""The machine as this process sees it: its cores, and running work beside it on the others."""
+"""The machine as this process sees it: cores, threads (torch's and numpy's/OpenCV's BLAS), device and bf16.
+
+torch is imported inside the functions that need it: ``import sceneloc`` and the stages that need no network
+(synth, map, info) stay free of its import time.
+"""
 from __future__ import annotations
 
+import functools
 import os
+import platform
 from collections.abc import Iterator
 from contextlib import contextmanager
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from sceneloc.errors import InputError
+
+if TYPE_CHECKING:
+    import torch
 
 
 def cpu_threads() -> int:
@@ -35,3 +50,89 @@ def pinned(cores: set[int] | None) -> Iterator[None]:
         yield
     finally:
         os.sched_setaffinity(0, before)
+
+
+def pick_device(device: str = "auto") -> torch.device:
+    """``auto``: CUDA where there is a device, else the CPU; ``cuda`` without one is an input error."""
+    import torch
+
+    if device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if device == "cuda" and not torch.cuda.is_available():
+        raise InputError("--device cuda: no CUDA device is available (use --device auto or cpu)")
+    return torch.device(device)
+
+
+@functools.lru_cache(maxsize=1)
+def cpu_has_fast_bf16() -> bool:
+    """Whether this CPU computes in bf16 natively (AMX or AVX-512 BF16).
+
+    Measured: with AMX, bf16 runs the encoder about 4x faster than fp32; on an AVX-512 CPU without BF16 it
+    runs 2.6x slower (320x240 on one thread: 206 ms against 79 ms), so bf16 is used only where it pays.
+    """
+    import torch
+
+    for probe in ("_is_amx_tile_supported", "_is_avx512_bf16_supported"):  # private in torch 2.x, hence getattr
+        fn = getattr(torch.cpu, probe, None)
+        try:
+            if fn is not None and fn():
+                return True
+        except Exception:  # noqa: BLE001 - a probe that fails just means "not known to be fast"
+            pass
+    return False
+
+
+def autocast(device: torch.device, enabled: bool = True):
+    """Mixed precision where it is faster: fp16 on CUDA, bf16 on CPUs with native bf16, else fp32."""
+    import torch
+
+    if device.type == "cpu":
+        return torch.autocast("cpu", dtype=torch.bfloat16, enabled=enabled and cpu_has_fast_bf16())
+    return torch.autocast(device.type, dtype=torch.float16, enabled=enabled)
+
+
+# numpy and OpenCV each bundle OpenBLAS, whose worker threads keep spinning for a while after each call; on 2
+# cores they took the cores from torch's threads and doubled a query's network time
+# (docs/experiments/2026-12-18_one-blas-thread.md). A query's products are small, so one thread loses nothing;
+# torch's own pool (OpenMP) is left alone.
+@functools.lru_cache(maxsize=1)
+def _openblas():
+    import cv2  # noqa: F401 - loaded first, so that the controller sees OpenCV's copy of OpenBLAS too
+    import numpy  # noqa: F401
+    from threadpoolctl import ThreadpoolController
+
+    return ThreadpoolController().select(internal_api="openblas")
+
+
+def one_blas_thread():
+    """A context manager: OpenBLAS (every copy loaded) on one thread inside, as before outside (about 30 us)."""
+    return _openblas().limit(limits=1)
+
+
+def environment(device: str) -> dict:
+    """Versions, CPU, device and bf16 support: what every benchmark result records beside its figures."""
+    import cv2
+    import kornia
+    import pycolmap
+    import torch
+
+    from sceneloc import __version__
+
+    cpu = platform.processor()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    dev = pick_device(device)
+    return {
+        "sceneloc": __version__, "python": platform.python_version(), "platform": platform.platform(),
+        "torch": torch.__version__, "pycolmap": pycolmap.__version__, "opencv": cv2.__version__,
+        "kornia": kornia.__version__, "numpy": np.__version__, "device": str(dev),
+        "gpu": torch.cuda.get_device_name(0) if dev.type == "cuda" else None,
+        "torch_threads": torch.get_num_threads(), "cpu_count": os.cpu_count(), "cpu": cpu,
+        # training speed differs ~5x between CPUs with and without native bf16 (docs/results.md)
+        "cpu_fast_bf16": cpu_has_fast_bf16(),
+    }

@@ -33,13 +33,20 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
-from sceneloc.network.encoders import pretrained_encoder, save_encoder
 from sceneloc.errors import InputError
-from sceneloc.network.model import (ENCODER_ARCH_KEYS, OUTPUT_STRIDE, Encoder, autocast, encoder_arch, normalise_gray,
-                                    output_pixel_centers, pick_device)
+from sceneloc.network.encoders import pretrained_encoder, save_encoder
+from sceneloc.network.model import (
+    ENCODER_ARCH_KEYS,
+    OUTPUT_STRIDE,
+    Encoder,
+    encoder_arch,
+    normalise_gray,
+    output_pixel_centers,
+)
+from sceneloc.runtime import autocast, pick_device
 from sceneloc.scenes.synthetic import is_rendered, synth_scene
-from sceneloc.training.trainset import TrainingSet, load_training_set
 from sceneloc.training.trainer import ARCH, _atomic_torch_save, _crop_affine
+from sceneloc.training.trainset import TrainingSet, load_training_set
 
 FIRST_SEED = 100  # seeds below are kept for evaluation scenes the encoder never saw
 

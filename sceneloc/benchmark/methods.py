@@ -15,9 +15,9 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from sceneloc.scenes.sevenscenes import Scene, load_scene
 from sceneloc.errors import InputError
 from sceneloc.runtime import pinned, split_cores
+from sceneloc.scenes.sevenscenes import Scene, load_scene
 
 
 @dataclass
@@ -90,7 +90,7 @@ def run_sceneloc(scene: Scene, train_source: Path, model_path: Path, reuse: bool
 
 def _model_meta(path: Path) -> dict:
     try:
-        from sceneloc.network.model import describe_model
+        from sceneloc.network.model_file import describe_model
 
         return describe_model(path)
     except Exception:  # noqa: BLE001 - metadata is optional here

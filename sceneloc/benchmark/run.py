@@ -11,21 +11,19 @@ import argparse
 import contextlib
 import json
 import math
-import os
-import platform
 import shutil
 import time
 from pathlib import Path
 
 import numpy as np
 
-from sceneloc.files import write_text_atomic
-from sceneloc.scenes.sevenscenes import Scene, list_scenes, load_scene
-from sceneloc.errors import InputError
-from sceneloc.geometry import camera_center, quat_wxyz_from_matrix
 from sceneloc.benchmark.methods import MethodRun, SiftBuild, run_sceneloc, run_sift, sfm_map, sift_map_options
 from sceneloc.benchmark.metrics import BUCKETS, average, frame_errors, json_safe, summarize
-from sceneloc.runtime import cpu_threads
+from sceneloc.errors import InputError
+from sceneloc.files import write_text_atomic
+from sceneloc.geometry import camera_center, quat_wxyz_from_matrix
+from sceneloc.runtime import cpu_threads, environment
+from sceneloc.scenes.sevenscenes import Scene, list_scenes, load_scene
 
 METHODS = ("sceneloc", "sift")
 METHOD_COLOURS = {"sceneloc": (200, 90, 20), "sift": (30, 120, 230)}  # BGR: blue, orange; fixed across plots
@@ -45,35 +43,6 @@ def format_pose_line(name: str, cam_from_world: np.ndarray) -> str:
     q = quat_wxyz_from_matrix(cam_from_world[:3, :3])
     t = cam_from_world[:3, 3]
     return f"{name} " + " ".join(f"{v:.9g}" for v in (*q, *t))
-
-
-def environment(device: str) -> dict:
-    import cv2
-    import kornia
-    import pycolmap
-    import torch
-
-    from sceneloc import __version__
-    from sceneloc.network.model import cpu_has_fast_bf16, pick_device
-
-    cpu = platform.processor()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    dev = pick_device(device)
-    return {
-        "sceneloc": __version__, "python": platform.python_version(), "platform": platform.platform(),
-        "torch": torch.__version__, "pycolmap": pycolmap.__version__, "opencv": cv2.__version__,
-        "kornia": kornia.__version__, "numpy": np.__version__, "device": str(dev),
-        "gpu": torch.cuda.get_device_name(0) if dev.type == "cuda" else None,
-        "torch_threads": torch.get_num_threads(), "cpu_count": os.cpu_count(), "cpu": cpu,
-        # training speed differs ~6x between CPUs with and without native bf16 (README, "Speed and hardware")
-        "cpu_fast_bf16": cpu_has_fast_bf16(),
-    }
 
 
 # --- outputs ---------------------------------------------------------------------------------------

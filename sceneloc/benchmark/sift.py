@@ -24,11 +24,10 @@ import numpy as np
 import pycolmap
 import torch
 
-from sceneloc.files import atomic_path
-from sceneloc.blas import one_blas_thread
 from sceneloc.errors import InputError
+from sceneloc.files import atomic_path
 from sceneloc.localization.pnp import solve_pose
-from sceneloc.runtime import cpu_threads
+from sceneloc.runtime import cpu_threads, one_blas_thread
 
 RETRIEVAL_FILE = "retrieval.npz"
 VOCAB_WORDS = 512
@@ -207,7 +206,7 @@ class SiftBaseline:
               **kwargs) -> tuple["SiftBaseline", float]:
         """Extract, triangulate from the scene's training poses and index; returns (baseline, build seconds).
         ``map_options`` go to ``map_images`` (e.g. ``first_octave``); queries use the map's first octave."""
-        from sceneloc.mapping.build import map_images  # the map stage: imported here so the benchmark runs without it for sceneloc
+        from sceneloc.mapping.build import map_images
 
         out_dir = Path(out_dir)
         t0 = time.perf_counter()

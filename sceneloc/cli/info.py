@@ -7,9 +7,9 @@ from pathlib import Path
 
 import numpy as np
 
-from sceneloc.scenes.sevenscenes import is_scene_folder, list_scenes, load_scene
 from sceneloc.errors import InputError
 from sceneloc.geometry import camera_center
+from sceneloc.scenes.sevenscenes import is_scene_folder, list_scenes, load_scene
 
 
 def describe_scene(root: Path) -> dict:
@@ -29,7 +29,7 @@ def describe(path: str | Path) -> dict:
     if not path.exists():
         raise InputError(f"{path}: no such file or folder")
     if path.is_file():
-        from sceneloc.network.model import describe_model  # a model file
+        from sceneloc.network.model_file import describe_model  # a model file
 
         return describe_model(path)
     if (path / "map.json").exists():

@@ -18,12 +18,20 @@ from pathlib import Path
 
 import numpy as np
 
-from sceneloc.files import write_text_atomic
-from sceneloc.blas import one_blas_thread
 from sceneloc.errors import InputError
+from sceneloc.files import write_text_atomic
 from sceneloc.geometry import camera_center, intrinsics_matrix, invert_rigid, quat_wxyz_from_matrix, scale_intrinsics
-from sceneloc.localization.queries import (CameraOption, Query, _query_for_file, check_intrinsics, gather_queries,
-                                           model_intrinsics, parse_intrinsics, read_image)
+from sceneloc.localization.queries import (
+    CameraOption,
+    Query,
+    _query_for_file,
+    check_intrinsics,
+    gather_queries,
+    model_intrinsics,
+    parse_intrinsics,
+    read_image,
+)
+from sceneloc.runtime import one_blas_thread
 
 # At 640-pixel image width (the field's usual scale), see threshold_for_width. 20 px measured best with the
 # default 10-minute model on the 300 test frames of the default synthetic room (USAC_FAST; 5cm/5deg):
@@ -130,8 +138,9 @@ class Localizer:
                  iterations: int | None = None, min_inliers: int | None = None,
                  min_inlier_ratio: float = DEFAULT_MIN_INLIER_RATIO, camera: CameraOption | None = None,
                  precision: str = "auto", refine: str = "auto"):
-        from sceneloc.network.model import load_model, pick_device
         from sceneloc.localization import pnp
+        from sceneloc.network.model_file import load_model
+        from sceneloc.runtime import pick_device
 
         self.device = pick_device(device)
         self.model_path = Path(model_path)
@@ -199,8 +208,8 @@ class Localizer:
             return self._solve(rgb, K, source, name, t0)
 
     def _solve(self, rgb: np.ndarray, K: np.ndarray, source: str, name: str, t0: float) -> LocalizationResult:
-        from sceneloc.network.model import predict_query
         from sceneloc.localization.pnp import ROBUST_SCALE, refine_lm, refine_robust, solve_pose
+        from sceneloc.network.predict import predict_query
 
         h, w = rgb.shape[:2]
         use_kf = self.refine == "keyframes"
@@ -253,7 +262,8 @@ class Localizer:
         """
         import cv2
 
-        from sceneloc.localization.keyframes import detect, orb, refine_pose
+        from sceneloc.localization.keyframes import refine_pose
+        from sceneloc.network.keyframes import detect, orb
 
         t = time.perf_counter()
         if self._orb is None:

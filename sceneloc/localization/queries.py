@@ -14,9 +14,9 @@ from pathlib import Path
 
 import numpy as np
 
-from sceneloc.scenes.sevenscenes import IMAGE_SUFFIXES, is_scene_folder, load_scene
 from sceneloc.errors import InputError
 from sceneloc.geometry import intrinsics_matrix, scale_intrinsics
+from sceneloc.scenes.sevenscenes import IMAGE_SUFFIXES, is_scene_folder, load_scene
 
 _COLOR_RE = re.compile(r"\.color\.(png|jpe?g)$", re.IGNORECASE)
 

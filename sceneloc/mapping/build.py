@@ -19,8 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
-from sceneloc.files import write_text_atomic
 from sceneloc.errors import InputError
+from sceneloc.files import write_text_atomic
 
 MAP_FORMAT = "sceneloc-map"
 MAP_VERSION = 1

@@ -16,10 +16,10 @@ import cv2
 import numpy as np
 import pycolmap
 
-from sceneloc.scenes.sevenscenes import Scene
 from sceneloc.errors import InputError
 from sceneloc.geometry import camera_center, from_rigid3d, pose_error, to_rigid3d
 from sceneloc.runtime import cpu_threads
+from sceneloc.scenes.sevenscenes import Scene
 
 READABLE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp", ".ppm", ".pgm")
 UNDISTORTED_MODELS = ("SIMPLE_PINHOLE", "PINHOLE")

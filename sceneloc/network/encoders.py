@@ -13,14 +13,14 @@ from __future__ import annotations
 
 import functools
 import hashlib
-import os
 from pathlib import Path
 
 import numpy as np
 import torch
 
 from sceneloc.errors import InputError
-from sceneloc.network.model import Encoder, _plain, encoder_arch, load_payload, normalise_gray, write_payload
+from sceneloc.files import load_payload, plain, write_payload
+from sceneloc.network.model import Encoder, encoder_arch, normalise_gray
 
 FROM_PRETRAINED = ("pretrained", "finetune")  # encoders that start from the shipped weights
 FROZEN = ("pretrained", "random")  # encoders that are never trained: the whole budget goes to the head
@@ -46,7 +46,7 @@ def save_encoder(path: str | Path, encoder: Encoder, meta: dict) -> str:
     """Write encoder weights (fp16) with their hash and plain metadata; returns the hash."""
     state = {k: (v.half() if v.is_floating_point() else v).cpu() for k, v in encoder.state_dict().items()}
     digest = state_hash(state)
-    write_payload(path, {"format": ENCODER_FORMAT, "version": 1, "hash": digest, "meta": _plain(meta),
+    write_payload(path, {"format": ENCODER_FORMAT, "version": 1, "hash": digest, "meta": plain(meta),
                          "state_dict": state})
     return digest
 
@@ -66,12 +66,9 @@ def _pretrained_payload(path: str) -> dict:
 
 
 def pretrained_encoder(path: str | Path | None = None) -> tuple[Encoder, str, dict]:
-    """The shipped encoder (frozen, eval mode), its hash and its metadata.
-
-    ``SCENELOC_ENCODER_FILE`` names another encoder file (to evaluate one being pretrained); models trained
-    with it record its hash, and load only where the same file is in use.
-    """
-    payload = _pretrained_payload(str(path or os.environ.get("SCENELOC_ENCODER_FILE") or PRETRAINED_FILE))
+    """The shipped encoder (frozen, eval mode), its hash and its metadata; ``path`` names another encoder file
+    (``TrainConfig.encoder_file``, to evaluate one being pretrained)."""
+    payload = _pretrained_payload(str(path or PRETRAINED_FILE))
     enc = Encoder.from_arch(encoder_arch(payload["meta"]))
     enc.load_state_dict({k: v.float() for k, v in payload["state_dict"].items()})
     for p in enc.parameters():

@@ -11,14 +11,14 @@ from pathlib import Path
 
 import numpy as np
 
+from sceneloc.errors import InputError
 from sceneloc.files import write_bytes_atomic
 from sceneloc.scenes.sevenscenes import load_scene
-from sceneloc.errors import InputError
 
 
 def scene_point_cloud(model, scene, max_frames: int = 100, split: str = "train") -> tuple[np.ndarray, np.ndarray]:
     """(xyz_n3 world metres, rgb_n3 uint8) predicted for up to ``max_frames`` frames spread over ``split``."""
-    from sceneloc.network.model import predict_coords
+    from sceneloc.network.predict import predict_coords
 
     frames = scene.split(split) or scene.train + scene.test
     if not frames:
@@ -51,7 +51,8 @@ def write_ply(path: Path, xyz_n3: np.ndarray, rgb_n3: np.ndarray) -> None:
 def export_point_cloud(model_path: str | Path, out: str | Path, scene: str | Path | None = None,
                        max_frames: int = 100, device: str = "auto", split: str = "train") -> int:
     """Write the model's view of ``scene`` (default: its training scene) to ``out`` (.ply). Returns the point count."""
-    from sceneloc.network.model import load_model, pick_device
+    from sceneloc.network.model_file import load_model
+    from sceneloc.runtime import pick_device
 
     out = Path(out)
     if out.suffix.lower() != ".ply":

@@ -21,10 +21,10 @@ import numpy as np
 import trimesh
 from tqdm import tqdm
 
-from sceneloc.scenes.sevenscenes import write_matrix
 from sceneloc.errors import InputError
 from sceneloc.geometry import intrinsics_matrix, invert_rigid, look_at
 from sceneloc.runtime import cpu_threads
+from sceneloc.scenes.sevenscenes import write_matrix
 
 GENERATOR_VERSION = 2  # 2: embree queried directly (edge pixels may pick the other face)
 TEXEL_M = 0.004  # texture resolution: about 2 px per texel at 1 m for a 640x480, f=525 camera

@@ -15,7 +15,8 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
-from sceneloc.network.model import OUTPUT_STRIDE, Head, autocast, fuse_conv_bn, normalise_gray, output_pixel_centers
+from sceneloc.network.model import OUTPUT_STRIDE, Head, fuse_conv_bn, normalise_gray, output_pixel_centers
+from sceneloc.runtime import autocast
 from sceneloc.training.trainset import TrainingSet
 from sceneloc.training.warp import map_points, warp_to, with_tilt
 

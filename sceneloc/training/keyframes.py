@@ -16,8 +16,18 @@ import numpy as np
 import torch
 
 from sceneloc.geometry import invert_rigid, to_rigid3d
-from sceneloc.localization.keyframes import (MAX_KEYFRAMES, ORB_LEVELS, ORB_LEVELS_PHOTOS, RATIO, Keyframes, detect,
-                                             gem, lift, orb, view_distance)
+from sceneloc.network.keyframes import (
+    MAX_KEYFRAMES,
+    ORB_LEVELS,
+    ORB_LEVELS_PHOTOS,
+    RATIO,
+    Keyframes,
+    detect,
+    gem,
+    lift,
+    orb,
+    view_distance,
+)
 
 # the nearest other keyframes, whose corners a keyframe's corners are matched with to triangulate them. On a 5-minute
 # model of the default room, 75 keyframes, 150 test frames: 3 partners gave 44.7k points and, by an earlier version,
@@ -74,7 +84,8 @@ def build_keyframes(root, encoder: torch.nn.Module, net_K: np.ndarray, max_keyfr
     """
     from tqdm import tqdm
 
-    from sceneloc.network.model import resize_for_network, to_network_input
+    from sceneloc.network.model import to_network_input
+    from sceneloc.network.predict import resize_for_network
 
     found = training_views(root, use_depth) if max_keyframes > 0 else None
     if not found or not found[0]:

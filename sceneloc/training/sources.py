@@ -8,9 +8,9 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from sceneloc.scenes.sevenscenes import read_color
 from sceneloc.errors import InputError
 from sceneloc.geometry import scale_intrinsics
+from sceneloc.scenes.sevenscenes import read_color
 from sceneloc.training.trainset import SPARSE_CELL, TrainingSet, training_size
 
 

@@ -22,14 +22,21 @@ import torch
 from tqdm import tqdm
 
 from sceneloc import __version__
-from sceneloc.files import atomic_path
 from sceneloc.errors import InputError
+from sceneloc.files import atomic_path
 from sceneloc.network.encoders import ENCODERS, FROM_PRETRAINED, FROZEN, fit_batchnorm, pretrained_encoder
-from sceneloc.localization.keyframes import MAX_KEYFRAMES
-from sceneloc.training.losses import (angle_error_px, angle_error_world_px, coord_error_px, robust, tau_schedule,
-                                      world_rays)
-from sceneloc.network.model import (OUTPUT_STRIDE, SceneCoordNet, arch_kwargs, autocast, cpu_has_fast_bf16,
-                                    encoder_arch, fuse_conv_bn, normalise_gray, pick_device, save_model)
+from sceneloc.network.keyframes import MAX_KEYFRAMES
+from sceneloc.network.model import OUTPUT_STRIDE, SceneCoordNet, arch_kwargs, encoder_arch, fuse_conv_bn, normalise_gray
+from sceneloc.network.model_file import save_model
+from sceneloc.runtime import autocast, cpu_has_fast_bf16, pick_device
+from sceneloc.training.losses import (
+    angle_error_px,
+    angle_error_world_px,
+    coord_error_px,
+    robust,
+    tau_schedule,
+    world_rays,
+)
 from sceneloc.training.trainset import TrainingSet, load_training_set
 from sceneloc.training.warp import map_points, warp_to, with_tilt
 
@@ -52,7 +59,8 @@ class TrainConfig:
     coord_handover: float = 0.2
     coord_weight_end: float = 0.0
     prior_depth_m: float | None = None  # poses-only warm start: a point this far along each ray
-    encoder: str = "finetune"  # finetune | pretrained | scratch | random (sceneloc/encoders.py)
+    encoder: str = "finetune"  # finetune | pretrained | scratch | random (sceneloc/network/encoders.py)
+    encoder_file: str | None = None  # another pretrained encoder file (to evaluate one); None: the shipped one
     head_fraction: float = 0.5  # share of the budget for head-only training (scratch; frozen encoders: all of it)
     # finetune: share for the head alone on the pretrained features first (linear probe, then fine-tune). At 5
     # minutes on the default room 0.1 measured 92.7% and 94.7% (seeds 0, 1) within 5cm/5deg, 0.2 90.7%, 0 88.7%.
@@ -274,7 +282,7 @@ def _train(scene, model_path, minutes, iterations, supervision, device, resume, 
         raise InputError(f"train: --crop must be a multiple of {OUTPUT_STRIDE}, got {cfg.crop}")
     arch = dict(ARCH, encoder=cfg.encoder, head_hidden=cfg.head_hidden)
     if cfg.encoder in FROM_PRETRAINED:
-        encoder, arch["encoder_hash"], enc_meta = pretrained_encoder()
+        encoder, arch["encoder_hash"], enc_meta = pretrained_encoder(cfg.encoder_file)
         arch.update(encoder_arch(enc_meta))  # the network is built around the file's encoder
     # on a CPU, about 320 px wide (half of 640x480) buys four times the views per minute; the pretrained
     # encoder learned its features at that scale (320x240, f = 262.5 px), so it keeps 320 on CUDA too

@@ -15,9 +15,9 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from sceneloc.scenes.sevenscenes import is_scene_folder, load_scene
 from sceneloc.errors import InputError
 from sceneloc.geometry import camera_center, scale_intrinsics
+from sceneloc.scenes.sevenscenes import is_scene_folder, load_scene
 
 SPARSE_CELL = 4  # SfM points are rasterised on a grid of this many pixels
 

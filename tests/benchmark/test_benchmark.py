@@ -12,8 +12,8 @@ import cv2
 import numpy as np
 import pytest
 
-from sceneloc.geometry import invert_rigid, look_at, make_rigid, matrix_from_quat_wxyz
 from sceneloc.benchmark.metrics import BUCKETS, METRIC_KEYS, accuracy, average, frame_errors, json_safe, summarize
+from sceneloc.geometry import invert_rigid, look_at, make_rigid, matrix_from_quat_wxyz
 from sceneloc.runtime import cpu_threads
 
 

@@ -8,13 +8,16 @@ import numpy as np
 import pytest
 import torch
 
-from sceneloc.scenes.sevenscenes import load_scene
-from sceneloc.network.encoders import pretrained_encoder
+from sceneloc.files import write_payload
 from sceneloc.geometry import invert_rigid, make_rigid, pose_error, project
-from sceneloc.localization.keyframes import Keyframes, detect, gem, lift, refine_pose
+from sceneloc.localization.keyframes import refine_pose
+from sceneloc.network.encoders import pretrained_encoder
+from sceneloc.network.keyframes import Keyframes, detect, gem, lift
+from sceneloc.network.model import fuse_conv_bn, to_network_input
+from sceneloc.network.model_file import load_model, read_model_payload, save_model
+from sceneloc.network.predict import resize_for_network
+from sceneloc.scenes.sevenscenes import load_scene
 from sceneloc.training.keyframes import build_keyframes
-from sceneloc.network.model import (fuse_conv_bn, load_model, read_model_payload, resize_for_network, save_model,
-                                    to_network_input, write_payload)
 
 
 @pytest.fixture(scope="module")

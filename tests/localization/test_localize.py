@@ -13,11 +13,12 @@ import torch
 
 import sceneloc
 from sceneloc.cli.main import main as cli_main
-from sceneloc.scenes.sevenscenes import load_scene
 from sceneloc.geometry import backproject_depth, make_rigid, matrix_from_quat_wxyz, pose_error
 from sceneloc.localization.localizer import Localizer
 from sceneloc.localization.queries import exif_focal_px, gather_queries, read_image
-from sceneloc.network.model import OUTPUT_STRIDE, SceneCoordNet, save_model, to_network_input
+from sceneloc.network.model import OUTPUT_STRIDE, SceneCoordNet, to_network_input
+from sceneloc.network.model_file import save_model
+from sceneloc.scenes.sevenscenes import load_scene
 
 
 def run_cli(*args):
@@ -192,8 +193,10 @@ def test_untrained_model_gives_failures_not_poses(tiny_scene, tmp_path):
 def test_int8_queries_stay_close_to_fp32(tiny_scene, small_model, tmp_path):
     """The int8 encoder (calibrated on training views) moves the predicted points far less than the model's
     own error against the depth maps, and localizes the same frames as fp32."""
+    from sceneloc.files import write_payload
     from sceneloc.network import int8
-    from sceneloc.network.model import load_model, predict_coords, read_model_payload, write_payload
+    from sceneloc.network.model_file import load_model, read_model_payload
+    from sceneloc.network.predict import predict_coords
 
     if not int8.available():
         pytest.skip(f"this torch has no {int8.ENGINE} int8 kernels")
@@ -402,7 +405,7 @@ def test_queries_run_numpy_and_opencv_blas_on_one_thread():
     import cv2  # noqa: F401
     from threadpoolctl import threadpool_info
 
-    from sceneloc.blas import one_blas_thread
+    from sceneloc.runtime import one_blas_thread
 
     def openblas():
         return {i["filepath"]: i["num_threads"] for i in threadpool_info() if i["internal_api"] == "openblas"}

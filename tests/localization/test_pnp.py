@@ -2,9 +2,9 @@
 import numpy as np
 import pytest
 
-from sceneloc.scenes.sevenscenes import load_scene
 from sceneloc.geometry import backproject_depth, pose_error
 from sceneloc.localization.pnp import FLAG_NAMES, reprojection_errors, solve_pose
+from sceneloc.scenes.sevenscenes import load_scene
 
 
 def _correspondences(scene_root, outlier_fraction=0.5, pixel_noise=0.0, seed=0):

@@ -56,9 +56,9 @@ def reprojection_errors(m) -> np.ndarray:
 def test_synthetic_sfm_registers_all_and_aligns(lap_scene, tmp_path):
     import pycolmap
 
-    from sceneloc.scenes.sevenscenes import load_scene
     from sceneloc.geometry import pose_error
     from sceneloc.mapping.build import describe_map, load_map, map_images
+    from sceneloc.scenes.sevenscenes import load_scene
 
     out = tmp_path / "map"
     r = map_images(lap_scene, out, align_to=lap_scene, progress=False)
@@ -96,8 +96,8 @@ def test_synthetic_sfm_registers_all_and_aligns(lap_scene, tmp_path):
 def test_poses_from_keeps_poses_and_triangulates_precisely(short_scene, tmp_path):
     import pycolmap
 
-    from sceneloc.scenes.sevenscenes import load_scene
     from sceneloc.mapping.build import load_map, map_images
+    from sceneloc.scenes.sevenscenes import load_scene
 
     out = tmp_path / "tri"
     r = map_images(short_scene, out, poses_from=short_scene, matcher="vocabtree", progress=False)  # local tree
@@ -225,9 +225,9 @@ def test_bad_options_are_one_line(tmp_path, short_scene):
 
 
 def test_camera_params_and_frame_names(short_scene):
-    from sceneloc.scenes.sevenscenes import load_scene
     from sceneloc.errors import InputError
     from sceneloc.mapping.sfm import camera_params, reference_poses
+    from sceneloc.scenes.sevenscenes import load_scene
 
     assert camera_params("SIMPLE_RADIAL", (640, 480), None, None) == ""  # unknown: COLMAP's prior
     assert [float(v) for v in camera_params("SIMPLE_RADIAL", (640, 480), 500.0, None).split(",")] == [500, 320, 240, 0]

@@ -7,11 +7,12 @@ import numpy as np
 import pytest
 import torch
 
-from sceneloc.network import encoders
-from sceneloc.training import trainer as training
 from sceneloc.errors import InputError
-from sceneloc.network.model import (Encoder, SceneCoordNet, encoder_arch, fuse_conv_bn, load_model, predict_coords,
-                                    read_model_payload)
+from sceneloc.network import encoders
+from sceneloc.network.model import Encoder, SceneCoordNet, encoder_arch, fuse_conv_bn
+from sceneloc.network.model_file import load_model, read_model_payload
+from sceneloc.network.predict import predict_coords
+from sceneloc.training import trainer as training
 
 ROOT = Path(__file__).resolve().parents[2]
 FAST = dict(crop=64, batch=8, scale=1.0, progress=False, device="cpu")
@@ -47,7 +48,7 @@ def test_tampered_encoder_file_is_refused(tmp_path, other_encoder):
         encoders.read_encoder_file(tmp_path / "absent.pt")
 
 
-def test_head_only_model_file(tiny_scene, tmp_path, monkeypatch, other_encoder):
+def test_head_only_model_file(tiny_scene, tmp_path, other_encoder):
     r = training.train(tiny_scene, tmp_path / "m.pt", minutes=None, iterations=30, supervision="depth",
                        encoder="pretrained", **FAST)
     payload = read_model_payload(r.model_path)
@@ -59,12 +60,11 @@ def test_head_only_model_file(tiny_scene, tmp_path, monkeypatch, other_encoder):
     shipped = encoders.pretrained_encoder()[0].state_dict()
     assert all(torch.equal(v, shipped[k]) for k, v in m.net.encoder.state_dict().items())
     # a model trained against another encoder file is refused, with the hashes named
-    monkeypatch.setenv("SCENELOC_ENCODER_FILE", str(other_encoder))
     with pytest.raises(InputError, match="pretrained encoder"):
-        load_model(r.model_path)
+        load_model(r.model_path, encoder_file=other_encoder)
 
 
-def test_the_encoder_file_decides_the_network_architecture(tiny_scene, tmp_path, monkeypatch):
+def test_the_encoder_file_decides_the_network_architecture(tiny_scene, tmp_path):
     """An encoder file with a 1x1 last layer and a narrow layer before it gives models with those; files
     without the records mean the 3x3, 256-channel layers they were trained with."""
     torch.manual_seed(2)
@@ -72,9 +72,8 @@ def test_the_encoder_file_decides_the_network_architecture(tiny_scene, tmp_path,
     encoders.save_encoder(enc_file, Encoder(16, 256, last_kernel=1, mid_channels=128).eval(),
                           {"arch": {"encoder_width": 16, "channels": 256, "encoder_last_kernel": 1,
                                     "encoder_mid_channels": 128}})
-    monkeypatch.setenv("SCENELOC_ENCODER_FILE", str(enc_file))
     r = training.train(tiny_scene, tmp_path / "m.pt", minutes=None, iterations=4, supervision="depth",
-                       encoder="finetune", **FAST)
+                       encoder="finetune", encoder_file=str(enc_file), **FAST)
     meta = read_model_payload(r.model_path)["meta"]
     assert meta["arch"]["encoder_last_kernel"] == 1 and meta["arch"]["encoder_mid_channels"] == 128
     m = load_model(r.model_path)
@@ -84,17 +83,17 @@ def test_the_encoder_file_decides_the_network_architecture(tiny_scene, tmp_path,
     rgb = np.random.default_rng(0).integers(0, 256, (h, w, 3)).astype(np.uint8)
     xyz, uv = predict_coords(m, rgb, np.asarray(meta["K"]))
     assert xyz.shape == ((h // 8) * (w // 8), 3) and np.isfinite(xyz).all()
-    assert encoders.pretrained_encoder()[0].layers[7][0].kernel_size == (1, 1)
+    assert encoders.pretrained_encoder(enc_file)[0].layers[7][0].kernel_size == (1, 1)
     # the shipped file's record has no encoder_last_kernel: it stays the 3x3 network it was trained as
-    monkeypatch.delenv("SCENELOC_ENCODER_FILE")
     assert encoder_arch(encoders.pretrained_encoder()[2])["encoder_last_kernel"] == 3
     assert encoders.pretrained_encoder()[0].layers[7][0].kernel_size == (3, 3)
     assert encoders.pretrained_encoder()[0].layers[6][0].out_channels == 256
 
 
 def test_pretrained_head_training_reduces_angle_error(tiny_scene, tmp_path):
-    from sceneloc.scenes.sevenscenes import load_scene
     from test_training import median_angle_error
+
+    from sceneloc.scenes.sevenscenes import load_scene
 
     scene = load_scene(tiny_scene)
     frames = scene.train[::10]
@@ -145,6 +144,7 @@ def test_pretrain_tool_writes_a_loadable_encoder(tmp_path):
 def test_pretraining_correspondences_see_the_same_3d_point(tiny_scene):
     sys.path.insert(0, str(ROOT / "scripts"))
     import pretrain_encoder as pe
+
     from sceneloc.training.trainset import load_training_set
 
     ts = load_training_set(tiny_scene, supervision="depth", scale=1.0, progress=False)

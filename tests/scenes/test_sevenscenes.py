@@ -3,9 +3,9 @@ import shutil
 import numpy as np
 import pytest
 
-from sceneloc.scenes.sevenscenes import list_scenes, load_scene
 from sceneloc.errors import InputError
 from sceneloc.geometry import is_rigid
+from sceneloc.scenes.sevenscenes import list_scenes, load_scene
 
 
 def test_reads_real_stairs_sample(stairs_sample):

@@ -2,8 +2,8 @@ import cv2
 import numpy as np
 import pytest
 
-from sceneloc.scenes.sevenscenes import load_scene
 from sceneloc.geometry import backproject_depth, project
+from sceneloc.scenes.sevenscenes import load_scene
 
 
 def warp_difference(scene, frame_a, frame_b, world_from_cam_a=None):
@@ -89,8 +89,8 @@ def test_parallel_rendering_ends_its_workers_quietly(tmp_path):
 
 def test_embree_and_numpy_ray_casters_agree():
     """The renderer's embree path (hit and depth from one embree query) against trimesh's pure-numpy caster."""
-    from sceneloc.scenes import synthetic as synth
     from sceneloc.geometry import intrinsics_matrix, invert_rigid
+    from sceneloc.scenes import synthetic as synth
 
     if not synth.trimesh.ray.has_embree:
         pytest.skip("embreex is not installed: the renderer uses the numpy caster only")

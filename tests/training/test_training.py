@@ -6,11 +6,12 @@ import numpy as np
 import pytest
 import torch
 
-from sceneloc.training import trainer as training
-from sceneloc.scenes.sevenscenes import load_scene
 from sceneloc.errors import InputError
+from sceneloc.network.model_file import load_model, read_model_payload
+from sceneloc.network.predict import predict_coords
+from sceneloc.scenes.sevenscenes import load_scene
+from sceneloc.training import trainer as training
 from sceneloc.training.losses import angle_error_px
-from sceneloc.network.model import load_model, predict_coords, read_model_payload
 
 FAST = dict(crop=64, batch=8, scale=1.0, progress=False, device="cpu")
 
@@ -113,8 +114,8 @@ def test_cli_bad_input(tmp_path):
 
 
 def test_head_flat_equals_head_convolutions():
-    from sceneloc.training.buffer import head_flat
     from sceneloc.network.model import Head
+    from sceneloc.training.buffer import head_flat
 
     head = Head(32, 16).eval()
     f = torch.randn(2, 32, 3, 4)
@@ -124,8 +125,8 @@ def test_head_flat_equals_head_convolutions():
 
 
 def test_buffer_cells_carry_their_source_pixels(tiny_scene):
-    from sceneloc.training.buffer import build_buffer
     from sceneloc.network.model import SceneCoordNet
+    from sceneloc.training.buffer import build_buffer
     from sceneloc.training.trainset import load_training_set
 
     ts = load_training_set(tiny_scene, progress=False)
@@ -148,8 +149,8 @@ def test_buffer_cells_carry_their_source_pixels(tiny_scene):
 
 def test_buffer_time_cap_keeps_views_from_the_whole_scene(tiny_scene):
     """max_seconds=0 stops after the minimum of 8 views, drawn from across the sequence, all unaugmented."""
-    from sceneloc.training.buffer import build_buffer
     from sceneloc.network.model import SceneCoordNet
+    from sceneloc.training.buffer import build_buffer
     from sceneloc.training.trainset import load_training_set
 
     ts = load_training_set(tiny_scene, progress=False)
@@ -262,17 +263,15 @@ def test_head_warmup_runs_head_then_end_to_end_then_head(tiny_scene, tmp_path, m
 
 
 def test_cpu_autocast_uses_bf16_only_where_the_cpu_has_it(monkeypatch):
-    """bf16 autocast is 2.6x slower than fp32 on AVX-512 CPUs without BF16: it follows the detection/override."""
-    from sceneloc.network.model import autocast, cpu_has_fast_bf16
+    """bf16 autocast is 2.6x slower than fp32 on AVX-512 CPUs without BF16: it follows the detection."""
+    from sceneloc import runtime
 
     conv = torch.nn.Conv2d(1, 4, 3)
     x = torch.randn(1, 1, 8, 8)
-    for forced, dtype in (("0", torch.float32), ("1", torch.bfloat16)):
-        monkeypatch.setenv("SCENELOC_CPU_BF16", forced)
-        cpu_has_fast_bf16.cache_clear()
-        with autocast(torch.device("cpu")):
+    for fast, dtype in ((False, torch.float32), (True, torch.bfloat16)):
+        monkeypatch.setattr(runtime, "cpu_has_fast_bf16", lambda fast=fast: fast)
+        with runtime.autocast(torch.device("cpu")):
             assert conv(x).dtype == dtype
-    cpu_has_fast_bf16.cache_clear()
 
 
 def test_training_threads_do_not_outlive_the_training(tiny_scene, tmp_path):

@@ -1,0 +1,118 @@
+"""Keyframes: training views kept in the model file for precise queries (docs/formats/model_file.md).
+
+Their ORB corners (OpenCV) with world points (lifted with depth maps, or triangulated from the training poses:
+:mod:`sceneloc.training.keyframes`) and a global descriptor (GeM of the final encoder's features). Training
+builds them; queries match against them (:mod:`sceneloc.localization.keyframes`).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import torch
+
+# 75 keyframes of 1000 corners: 3.3 MB. On a 5-minute model of the default room (150 test
+# frames, guided matching): 150 keyframes gave a median of 0.063 cm (6.5 MB), 75 0.065 cm, 150 of 500 corners 0.097 cm
+MAX_KEYFRAMES = 75
+ORB_FEATURES = 1000  # per keyframe and per query
+ORB_FAST_THRESHOLD = 10  # OpenCV's default (20) finds too few corners on smooth walls
+# one scale: keyframes are picked near the query, so scales match, and the finest corners pin poses best.
+# benchmarks/bench_keyframes.py on a 10-minute model, default room, 300 test frames (2 keyframes, no Cauchy step):
+# 8 levels 98.7% within 5cm/5deg, median 0.168 cm; 4 levels 99.3%, 0.125 cm; 2 levels 99.7%, 0.114 cm;
+# 1 level 100%, 0.103 cm
+ORB_LEVELS = 1
+# photo collections (``sceneloc map`` folders) are another matter: their views are metres apart and see the same
+# surfaces at other scales. On 22 of Lund's 29 street photos (5-minute model, 7 held out) one scale triangulated
+# 338 points and no held-out photo matched its keyframes; 8 scales (1.2 apart, ORB's default) 1632 points and 3
+# of 7 photos matched, their errors 0.2-3.1% of the scene's depth against the network's 1.2-27%
+ORB_LEVELS_PHOTOS = 8
+RATIO = 0.8  # Lowe's ratio test on Hamming distances
+DEPTH_EDGE = 0.05  # a corner whose 5x5 neighbourhood spans more depth than this share of its own is on an edge
+GEM_P = 3.0
+
+
+@dataclass
+class Keyframes:
+    """Keyframes of one scene: poses, ORB descriptors and their world points (CSR by keyframe), descriptors."""
+
+    names: list[str]
+    world_from_cam: np.ndarray  # (N, 4, 4)
+    offsets: np.ndarray  # (N + 1,) keyframe i's features are rows offsets[i]:offsets[i + 1]
+    descriptors: np.ndarray  # (M, 32) uint8 ORB
+    xyz: np.ndarray  # (M, 3) float32 world points, metres
+    gem: np.ndarray  # (N, C) float32, unit length
+    lift: str = "depth"  # where the points came from: "depth" maps or "triangulation" from the training poses
+    orb_levels: int = ORB_LEVELS  # the scales ORB looked at, in keyframes and so in queries
+
+    def __len__(self) -> int:
+        return len(self.names)
+
+    def features(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        a, b = self.offsets[i], self.offsets[i + 1]
+        return self.descriptors[a:b], self.xyz[a:b]
+
+    def nearest(self, cam_from_world: np.ndarray, k: int) -> np.ndarray:
+        """The k keyframes closest to a camera by :func:`view_distance`."""
+        return np.argsort(view_distance(self.world_from_cam, np.linalg.inv(cam_from_world)))[:k]
+
+    def most_similar(self, gem_c: np.ndarray, k: int) -> np.ndarray:
+        return np.argsort(-(self.gem @ gem_c))[:k]
+
+    def to_payload(self) -> dict:
+        """Tensors and plain values only (model files load with ``weights_only=True``)."""
+        return {"names": list(self.names), "world_from_cam": torch.from_numpy(self.world_from_cam.astype(np.float64)),
+                "offsets": torch.from_numpy(self.offsets.astype(np.int64)),
+                "descriptors": torch.from_numpy(np.ascontiguousarray(self.descriptors, np.uint8)),
+                "xyz": torch.from_numpy(self.xyz.astype(np.float32)), "gem": torch.from_numpy(self.gem.astype(np.float16)),
+                "lift": self.lift, "orb_levels": int(self.orb_levels)}
+
+    @classmethod
+    def from_payload(cls, d: dict) -> "Keyframes":
+        kf = cls(list(d["names"]), d["world_from_cam"].numpy(), d["offsets"].numpy(), d["descriptors"].numpy(),
+                 d["xyz"].numpy(), d["gem"].float().numpy(), str(d.get("lift", "depth")),
+                 int(d.get("orb_levels", ORB_LEVELS)))
+        n = len(kf.names)
+        if not (kf.world_from_cam.shape == (n, 4, 4) and kf.offsets.shape == (n + 1,) and kf.gem.shape[0] == n
+                and kf.descriptors.shape == (int(kf.offsets[-1]), 32) and kf.xyz.shape == (int(kf.offsets[-1]), 3)):
+            raise ValueError("keyframe arrays do not fit together")
+        return kf
+
+
+def view_distance(world_from_cam_n44: np.ndarray, world_from_cam_44: np.ndarray) -> np.ndarray:
+    """How far apart views are: camera distance (m) plus the angle between viewing directions / 30 degrees."""
+    dist = np.linalg.norm(world_from_cam_n44[:, :3, 3] - world_from_cam_44[:3, 3], axis=1)
+    cos = np.clip(world_from_cam_n44[:, :3, 2] @ world_from_cam_44[:3, 2], -1, 1)
+    return dist + np.degrees(np.arccos(cos)) / 30.0
+
+
+def orb(features: int = ORB_FEATURES, levels: int = ORB_LEVELS):
+    return cv2.ORB_create(nfeatures=features, fastThreshold=ORB_FAST_THRESHOLD, nlevels=levels)
+
+
+def detect(gray_hw: np.ndarray, detector=None) -> tuple[np.ndarray, np.ndarray]:
+    """ORB corners as (uv_n2 in COLMAP's pixel convention, descriptors (n, 32) uint8)."""
+    kp, des = (detector or orb()).detectAndCompute(gray_hw, None)
+    if des is None or not kp:
+        return np.zeros((0, 2)), np.zeros((0, 32), np.uint8)
+    return np.array([k.pt for k in kp], np.float64) + 0.5, des  # OpenCV puts the first pixel's centre at 0
+
+
+def lift(uv_n2: np.ndarray, depth_hw: np.ndarray, K: np.ndarray, world_from_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """World points (n, 3) of pixels from a depth map, and which are usable (valid depth, not on an edge)."""
+    h, w = depth_hw.shape
+    ui = np.clip(np.floor(uv_n2[:, 0]).astype(int), 0, w - 1)
+    vi = np.clip(np.floor(uv_n2[:, 1]).astype(int), 0, h - 1)
+    z = depth_hw[vi, ui].astype(np.float64)
+    box = np.ones((5, 5), np.uint8)
+    span = cv2.dilate(depth_hw, box) - cv2.erode(depth_hw, box)  # a zero (invalid) neighbour makes a wide span
+    ok = (z > 0) & (span[vi, ui] < DEPTH_EDGE * z)
+    rays = np.c_[(uv_n2 - K[:2, 2]) / [K[0, 0], K[1, 1]], np.ones(len(uv_n2))]
+    xyz = (rays * z[:, None]) @ world_from_cam[:3, :3].T + world_from_cam[:3, 3]
+    return xyz, ok
+
+
+def gem(features_bchw: torch.Tensor, p: float = GEM_P) -> np.ndarray:
+    """Generalized-mean pooling of an encoder's (non-negative) features to one unit vector (C,)."""
+    g = features_bchw[0].float().clamp(min=1e-6).pow(p).mean((1, 2)).pow(1.0 / p)
+    return (g / g.norm().clamp(min=1e-12)).cpu().numpy()
