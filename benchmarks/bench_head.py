@@ -23,8 +23,8 @@ from bench_train import evaluate  # tools/ is on the path when this script runs
 from sceneloc.benchmark.metrics import json_safe
 from sceneloc.network.model_file import load_model, save_model
 from sceneloc.scenes.sevenscenes import load_scene
+from sceneloc.training.sources import load_training_set
 from sceneloc.training.trainer import TrainConfig, _run_phase, new_state, phase_context, train
-from sceneloc.training.trainset import load_training_set
 
 
 def parse_option(text: str) -> dict:

@@ -45,8 +45,9 @@ from sceneloc.network.model import (
 )
 from sceneloc.runtime import autocast, pick_device
 from sceneloc.scenes.synthetic import is_rendered, synth_scene
+from sceneloc.training.sources import load_training_set
 from sceneloc.training.trainer import ARCH, _atomic_torch_save, _crop_affine
-from sceneloc.training.trainset import TrainingSet, load_training_set
+from sceneloc.training.trainset import TrainingSet
 
 FIRST_SEED = 100  # seeds below are kept for evaluation scenes the encoder never saw
 

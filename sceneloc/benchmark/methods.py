@@ -15,9 +15,14 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from sceneloc.benchmark.sift import SiftBaseline
 from sceneloc.errors import InputError
+from sceneloc.localization.localizer import Localizer
+from sceneloc.mapping.build import map_images
+from sceneloc.network.model_file import describe_model
 from sceneloc.runtime import pinned, split_cores
 from sceneloc.scenes.sevenscenes import Scene, load_scene
+from sceneloc.training.trainer import train
 
 
 @dataclass
@@ -50,8 +55,6 @@ def run_sceneloc(scene: Scene, train_source: Path, model_path: Path, reuse: bool
                  threads: int | None = None, before_queries=None, precision: str = "auto",
                  refine: str = "auto") -> MethodRun:
     """Train (or reuse) a model, then localize every test frame. ``before_queries()`` runs between the two."""
-    from sceneloc.localization.localizer import Localizer
-
     run = MethodRun("sceneloc")
     if reuse:
         training = _model_meta(model_path).get("training") or {}
@@ -63,8 +66,6 @@ def run_sceneloc(scene: Scene, train_source: Path, model_path: Path, reuse: bool
             run.build_s = None
             run.notes.append(f"model reused from {model_path}; its file records no training time")
     else:
-        from sceneloc.training.trainer import train
-
         t0 = time.perf_counter()
         train(train_source, model_path, minutes=minutes, iterations=iterations, device=device, progress=progress,
               threads=threads)
@@ -90,8 +91,6 @@ def run_sceneloc(scene: Scene, train_source: Path, model_path: Path, reuse: bool
 
 def _model_meta(path: Path) -> dict:
     try:
-        from sceneloc.network.model_file import describe_model
-
         return describe_model(path)
     except Exception:  # noqa: BLE001 - metadata is optional here
         return {}
@@ -114,8 +113,6 @@ def sift_map_options(scene: Scene) -> dict:
 def run_sift(scene: Scene, map_dir: Path, prebuilt: bool, progress: bool, extra_build_s: float = 0.0) -> MethodRun:
     """``prebuilt``: map_dir already holds a map (``--poses sfm``, or built by ``SiftBuild``); its build time
     is then ``extra_build_s`` plus loading it."""
-    from sceneloc.benchmark.sift import SiftBaseline
-
     run = MethodRun("sift")
     t0 = time.perf_counter()
     baseline = SiftBaseline(map_dir) if prebuilt else SiftBaseline.build(scene, map_dir, progress=progress,
@@ -133,8 +130,6 @@ def run_sift(scene: Scene, map_dir: Path, prebuilt: bool, progress: bool, extra_
 
 def sfm_map(scene: Scene, map_dir: Path, mapper: str, progress: bool) -> tuple[float, dict | None]:
     """SfM of the training images aligned by sim3 to their ground-truth centres; returns (seconds, alignment)."""
-    from sceneloc.mapping.build import map_images
-
     t0 = time.perf_counter()
     result = map_images(scene.root, map_dir, align_to=scene.root, mapper=mapper, progress=progress)
     return time.perf_counter() - t0, result.alignment
@@ -146,7 +141,6 @@ def _build_sift_child(scene_root: str, map_dir: str, cores: set[int], conn) -> N
     """Child process: build the sift map on ``cores`` and send back its build seconds (or an error)."""
     try:
         os.sched_setaffinity(0, cores)  # pycolmap then uses as many threads as cores here (cpu_threads)
-        from sceneloc.benchmark.sift import SiftBaseline
 
         scene = load_scene(scene_root)
         conn.send(("ok", SiftBaseline.build(scene, map_dir, progress=False, map_options=sift_map_options(scene))[1]))

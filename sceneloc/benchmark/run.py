@@ -7,7 +7,6 @@ score it against the ground truth. Outputs (see docs/formats/benchmark_report.md
 """
 from __future__ import annotations
 
-import argparse
 import contextlib
 import json
 import math
@@ -19,11 +18,13 @@ import numpy as np
 
 from sceneloc.benchmark.methods import MethodRun, SiftBuild, run_sceneloc, run_sift, sfm_map, sift_map_options
 from sceneloc.benchmark.metrics import BUCKETS, average, frame_errors, json_safe, summarize
+from sceneloc.benchmark.plots import cumulative_plot, horizontal_axes, top_view, write_png
 from sceneloc.errors import InputError
 from sceneloc.files import write_text_atomic
 from sceneloc.geometry import camera_center, quat_wxyz_from_matrix
 from sceneloc.runtime import cpu_threads, environment
 from sceneloc.scenes.sevenscenes import Scene, list_scenes, load_scene
+from sceneloc.scenes.synthetic import is_rendered, synth_scene
 
 METHODS = ("sceneloc", "sift")
 METHOD_COLOURS = {"sceneloc": (200, 90, 20), "sift": (30, 120, 230)}  # BGR: blue, orange; fixed across plots
@@ -60,8 +61,6 @@ def write_method_files(out: Path, scene: Scene, run: MethodRun, t_m: np.ndarray,
 
 
 def write_plots(out: Path, scene: Scene, runs: list[MethodRun], errors: dict[str, tuple[np.ndarray, np.ndarray]]) -> list[str]:
-    from sceneloc.benchmark.plots import cumulative_plot, horizontal_axes, top_view, write_png
-
     written = []
     t_cm = {m: e[0] * 100 for m, e in errors.items()}
     r_deg = {m: e[1] for m, e in errors.items()}
@@ -137,8 +136,6 @@ def report_markdown(report: dict) -> str:
 
 def prepare_synthetic(out: Path, frames: int, width: int, height: int, seed: int, progress: bool) -> Path:
     """The default synthetic scene in OUT/synthetic, rendered once and reused while its parameters match."""
-    from sceneloc.scenes.synthetic import is_rendered, synth_scene
-
     folder = out / "synthetic"
     if is_rendered(folder, seed=seed, frames_per_sequence=frames, train_sequences=2, test_sequences=1, width=width,
                    height=height):
@@ -295,58 +292,4 @@ def run_benchmark(data: str | Path | None = None, out: str | Path = "runs/benchm
 
 # --- CLI -------------------------------------------------------------------------------------------
 
-def add_parser(sub) -> None:
-    from sceneloc.cli.main import add_device_argument
 
-    p = sub.add_parser("benchmark", help="score sceneloc and a SIFT baseline on 7-Scenes-format scenes",
-                       description="Train/map each method on the training split of every scene, localize every test "
-                                   "frame and score against the ground truth. With no DATA (or --synthetic) it "
-                                   "renders the default synthetic scene into OUT/synthetic first.",
-                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("data", nargs="?", default=None, help="dataset root (several scene folders) or one scene folder")
-    p.add_argument("--synthetic", action="store_true", help="benchmark the default synthetic scene (ignores DATA)")
-    p.add_argument("--scenes", default=None, help="comma-separated scene folder names (default: all)")
-    p.add_argument("--out", default="runs/benchmark", help="output folder")
-    p.add_argument("--methods", default=",".join(METHODS), help=f"comma-separated, from {', '.join(METHODS)}")
-    p.add_argument("--minutes", type=float, default=10.0, help="training budget of sceneloc per scene")
-    p.add_argument("--iterations", type=int, default=None, help="cap on sceneloc's training iterations")
-    p.add_argument("--poses", choices=["gt", "sfm"], default="gt",
-                   help="training poses: ground truth, or an SfM map of the training images (sim3-aligned to GT for scoring)")
-    p.add_argument("--sfm-mapper", choices=["incremental", "global"], default="incremental",
-                   help="with --poses sfm: COLMAP's incremental or global mapper")
-    p.add_argument("--models", default=None, help="folder of <scene>.pt models to reuse instead of training")
-    add_device_argument(p)
-    g = p.add_argument_group("synthetic scene (with --synthetic or no DATA)")
-    g.add_argument("--frames", type=int, default=300, help="frames per sequence (2 train + 1 test sequences)")
-    g.add_argument("--width", type=int, default=640)
-    g.add_argument("--height", type=int, default=480)
-    g.add_argument("--seed", type=int, default=0)
-    order = p.add_mutually_exclusive_group()
-    order.add_argument("--serial", dest="parallel", action="store_false", default=argparse.SUPPRESS,
-                       help="build the methods one after the other, each with all cores (the default below "
-                            f"{PARALLEL_MIN_CORES} cores)")
-    order.add_argument("--parallel", dest="parallel", action="store_true", default=argparse.SUPPRESS,
-                       help="build the sift map on one core while sceneloc trains on the others (the default "
-                            f"with {PARALLEL_MIN_CORES} or more cores)")
-    from sceneloc.localization.localizer import PRECISIONS, REFINEMENTS
-
-    p.add_argument("--precision", choices=PRECISIONS, default="auto",
-                   help="sceneloc's query encoder (as `sceneloc localize --precision`)")
-    p.add_argument("--refine", choices=REFINEMENTS, default="auto",
-                   help="sceneloc's last step (as `sceneloc localize --refine`)")
-    p.add_argument("--quiet", action="store_true", help="no progress bars")
-    p.set_defaults(func=run)
-
-
-def _split(s: str | None) -> list[str] | None:
-    return [x.strip() for x in s.split(",") if x.strip()] if s else None
-
-
-def run(args) -> int:
-    run_benchmark(args.data, args.out, scenes=_split(args.scenes), methods=tuple(_split(args.methods) or ()),
-                           minutes=args.minutes, iterations=args.iterations, poses=args.poses, models=args.models,
-                           device=args.device, sfm_mapper=args.sfm_mapper, synthetic=args.synthetic, frames=args.frames, width=args.width,
-                           height=args.height, seed=args.seed, progress=not args.quiet, parallel=getattr(args, "parallel", None),
-                           precision=args.precision, refine=args.refine)
-    print(Path(args.out, "report.md").read_text())
-    return 0

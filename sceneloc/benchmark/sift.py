@@ -15,6 +15,7 @@ Query (``SiftBaseline.localize``):
 """
 from __future__ import annotations
 
+import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -27,6 +28,7 @@ import torch
 from sceneloc.errors import InputError
 from sceneloc.files import atomic_path
 from sceneloc.localization.pnp import solve_pose
+from sceneloc.mapping.build import map_images
 from sceneloc.runtime import cpu_threads, one_blas_thread
 
 RETRIEVAL_FILE = "retrieval.npz"
@@ -206,8 +208,6 @@ class SiftBaseline:
               **kwargs) -> tuple["SiftBaseline", float]:
         """Extract, triangulate from the scene's training poses and index; returns (baseline, build seconds).
         ``map_options`` go to ``map_images`` (e.g. ``first_octave``); queries use the map's first octave."""
-        from sceneloc.mapping.build import map_images
-
         out_dir = Path(out_dir)
         t0 = time.perf_counter()
         if not ((out_dir / "sfm").exists() and (out_dir / "database.db").exists()):
@@ -279,8 +279,6 @@ class SiftBaseline:
 
 def _map_options(map_dir: Path) -> dict:
     """The ``options`` of a map folder's map.json ({} where there is none, e.g. a bare COLMAP folder)."""
-    import json
-
     try:
         return dict(json.loads((map_dir / "map.json").read_text()).get("options") or {})
     except (OSError, ValueError, AttributeError):

@@ -9,6 +9,8 @@ import numpy as np
 
 from sceneloc.errors import InputError
 from sceneloc.geometry import camera_center
+from sceneloc.mapping.build import describe_map
+from sceneloc.network.model_file import describe_model  # a model file
 from sceneloc.scenes.sevenscenes import is_scene_folder, list_scenes, load_scene
 
 
@@ -29,12 +31,8 @@ def describe(path: str | Path) -> dict:
     if not path.exists():
         raise InputError(f"{path}: no such file or folder")
     if path.is_file():
-        from sceneloc.network.model_file import describe_model  # a model file
-
         return describe_model(path)
     if (path / "map.json").exists():
-        from sceneloc.mapping.build import describe_map
-
         return describe_map(path)
     if is_scene_folder(path):
         return describe_scene(path)

@@ -1,47 +1,29 @@
-"""The ``sceneloc`` command: a thin layer over the Python API.
+"""The ``sceneloc`` command: a thin layer over the Python API, one module per subcommand.
 
-Each stage module contributes its subcommand through ``add_parser(subparsers)``, which sets ``func``.
-Exit codes: 0 success, 2 bad input or usage, 1 internal error.
+Exit codes: 0 success, 2 bad input or usage (one line naming the file and the problem), 1 internal error,
+130 interrupted; ``--verbose`` shows tracebacks.
 """
 from __future__ import annotations
 
 import argparse
-import importlib
 import sys
 import traceback
 
+from sceneloc.cli import benchmark, export, info, localize, map, synth, train
+from sceneloc.cli.common import Parser
 from sceneloc.errors import InputError
 
-# Stage modules, in the order their subcommands are listed in --help.
-STAGE_MODULES = ("cli.synth", "cli.info", "mapping.build", "training.trainer", "localization.localizer",
-                 "network.export", "benchmark.run")
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message):  # usage errors: one line, exit 2
-        self.print_usage(sys.stderr)
-        print(f"sceneloc: error: {message}", file=sys.stderr)
-        sys.exit(2)
+COMMANDS = (synth, info, map, train, localize, export, benchmark)  # in the order --help lists them
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog="sceneloc", description="Visual relocalization by scene coordinate regression.",
-                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser = Parser(prog="sceneloc", description="Visual relocalization by scene coordinate regression.",
+                    formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     parser.add_argument("--verbose", action="store_true", help="show tracebacks of errors")
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
-    for name in STAGE_MODULES:
-        try:
-            module = importlib.import_module(f"sceneloc.{name}")
-        except ModuleNotFoundError as e:
-            if e.name == f"sceneloc.{name}":
-                continue  # stage not built yet
-            raise
-        module.add_parser(sub)
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=Parser)
+    for command in COMMANDS:
+        command.add_parser(sub)
     return parser
-
-
-def add_device_argument(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"], help="where the network runs")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import argparse
 
+from sceneloc.scenes.synthetic import synth_scene
+
 
 def add_parser(sub) -> None:
     p = sub.add_parser("synth", help="render a synthetic scene in 7-Scenes format",
@@ -22,8 +24,6 @@ def add_parser(sub) -> None:
 
 
 def run(args) -> int:
-    from sceneloc.scenes.synthetic import synth_scene
-
     out = synth_scene(args.out, frames=args.frames, train_seqs=args.train_seqs, test_seqs=args.test_seqs,
                       width=args.width, height=args.height, seed=args.seed, nuisance=args.nuisance,
                       focal=args.focal, overwrite=args.overwrite)

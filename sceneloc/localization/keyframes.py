@@ -15,6 +15,8 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+from sceneloc.geometry import project
+from sceneloc.localization.pnp import solve_pose
 from sceneloc.network.keyframes import RATIO, Keyframes, detect
 
 PRIOR_KEYFRAMES = 3  # keyframes matched when the network gave a pose
@@ -58,8 +60,6 @@ def _matches(kf: Keyframes, ids, uv_n2: np.ndarray, des: np.ndarray, K: np.ndarr
     corner are compared (OpenCV skips masked pairs), so the ratio test weighs only the candidates near the
     prior, and matching costs less.
     """
-    from sceneloc.geometry import project
-
     matcher = cv2.BFMatcher(cv2.NORM_HAMMING)
     q32 = uv_n2.astype(np.float32)
     q, p = [], []
@@ -91,7 +91,6 @@ def _solve(uv, xyz, K, width, iterations, min_inliers):
     # agree (retrieval, up to 2000: 100 ms of EPnP on a Lund photo); 150 test frames, alternating, the same
     # medians on a 1- and a 5-minute model, the keyframe step 21.7 against 22.6 ms and 30.8 against 31.4 ms
     # a pose that fewer than RETRIEVAL_MIN_SHARE of the matches agree with fails, near the prior or not
-    from sceneloc.localization.pnp import solve_pose
 
     r = solve_pose(uv, xyz, K, threshold_px=THRESHOLD_PX * width / 640.0, iterations=iterations,
                    min_inliers=min_inliers, flags=None)

@@ -1,44 +1,37 @@
-"""``sceneloc localize``: a trained model and photos in, camera poses (and whether to trust them) out.
+"""The localize stage: a trained model and photos in, camera poses (and whether to trust them) out.
 
-Per image: read it, find its intrinsics (:mod:`sceneloc.queries`), predict scene coordinates (network),
-RANSAC PnP + refinement (:mod:`sceneloc.pnp`), then, where the model has keyframes, ORB matches with those near
-that pose or like the image (:mod:`sceneloc.keyframes`). The output formats are described in
-docs/formats/localization_output.md.
+Per image: read it and find its intrinsics (:func:`sceneloc.localization.queries.prepare_query`), predict
+scene coordinates (network), RANSAC PnP + refinement (:mod:`sceneloc.localization.pnp`), then, where the model
+has keyframes, ORB matches with those near that pose or like the image (:mod:`sceneloc.localization.keyframes`).
+Output files: :mod:`sceneloc.localization.output`.
 """
 from __future__ import annotations
 
-import argparse
-import json
 import math
-import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from sceneloc.errors import InputError
-from sceneloc.files import write_text_atomic
-from sceneloc.geometry import camera_center, intrinsics_matrix, invert_rigid, quat_wxyz_from_matrix, scale_intrinsics
-from sceneloc.localization.queries import (
-    CameraOption,
-    Query,
-    _query_for_file,
-    check_intrinsics,
-    gather_queries,
-    model_intrinsics,
-    parse_intrinsics,
-    read_image,
-)
-from sceneloc.runtime import one_blas_thread
+from sceneloc.geometry import camera_center, invert_rigid, quat_wxyz_from_matrix
+from sceneloc.localization import pnp
+from sceneloc.localization.keyframes import refine_pose
+from sceneloc.localization.pnp import ROBUST_SCALE, PnPResult, inlier_spread, refine_lm, refine_robust, solve_pose
+from sceneloc.localization.queries import CameraOption, Query, prepare_query
+from sceneloc.network import int8
+from sceneloc.network.keyframes import detect, orb
+from sceneloc.network.model_file import load_model
+from sceneloc.network.predict import predict_query
+from sceneloc.runtime import one_blas_thread, pick_device
 
 # At 640-pixel image width (the field's usual scale), see threshold_for_width. 20 px measured best with the
 # default 10-minute model on the 300 test frames of the default synthetic room (USAC_FAST; 5cm/5deg):
 # 10 px 62%, 15 px 72%, 20 px 74%, 30 px 72%, 40 px 69% (its coordinates are off by a few cm, so 10 px is too strict).
 DEFAULT_THRESHOLD_PX = 20.0
-OUTPUT_FORMAT = "sceneloc-localization"
-OUTPUT_VERSION = 1
 MAX_CENTER_DISTANCE_SCALES = 10.0  # a camera this many scene radii from the scene centre is implausible
 # Poses from a poor model (benchmarks/bench_localize.py): wrong ones had 20-60 inliers of 1200 cells (< 5%),
 # right ones from a decent model 25-50%. Below 5% a pose is what chance gives, not a localization.
@@ -138,10 +131,6 @@ class Localizer:
                  iterations: int | None = None, min_inliers: int | None = None,
                  min_inlier_ratio: float = DEFAULT_MIN_INLIER_RATIO, camera: CameraOption | None = None,
                  precision: str = "auto", refine: str = "auto"):
-        from sceneloc.localization import pnp
-        from sceneloc.network.model_file import load_model
-        from sceneloc.runtime import pick_device
-
         self.device = pick_device(device)
         self.model_path = Path(model_path)
         self.model = load_model(model_path, self.device)
@@ -157,60 +146,20 @@ class Localizer:
         self._scale = float(self.model.net.scale)
         self._scene_cache: dict = {}
 
-    def intrinsics(self, query: Query | None, width: int, height: int, exif_focal: float | None,
-                   what: str) -> tuple[np.ndarray, str]:
-        """(K, source) for an image: command line, else its scene, else EXIF, else the training camera.
-
-        A scene's calibration comes before EXIF: EXIF gives the nominal lens focal length only.
-        """
-        K = self.camera.for_image(width, height)
-        source = "cli"
-        if K is None and query is not None and query.scene_K is not None:
-            sw, sh = query.scene_size
-            K, source = scale_intrinsics(query.scene_K, width / sw, height / sh), "scene"
-        if K is None and exif_focal is not None:
-            K, source = intrinsics_matrix(exif_focal, exif_focal, width / 2, height / 2), "exif"
-        if K is None:
-            K, source = model_intrinsics(self.model.K, self.model.train_size, width, height), "model"
-        if K is None:
-            tw, th = self.model.train_size
-            raise InputError(f"{what}: no intrinsics for this {width}x{height} image (no EXIF focal length, and the "
-                             f"model's training camera is {tw}x{th}, another aspect ratio); pass --focal F or "
-                             f"--intrinsics fx,fy,cx,cy")
-        check_intrinsics(K, width, height, f"{what}: intrinsics ({source})")
-        return K, source
-
     def localize(self, image: str | Path | np.ndarray, K: np.ndarray | None = None, name: str | None = None,
                  query: Query | None = None) -> LocalizationResult:
         """Localize one image (a path or an RGB uint8 array). Bad input gives a failed result, not an exception."""
         t0 = time.perf_counter()
-        if name is None:
-            name = "<array>" if isinstance(image, np.ndarray) else str(image)
         try:
-            if isinstance(image, np.ndarray):
-                rgb, exif_focal = _check_array(image), None
-            else:
-                if query is None:  # a frame of a 7-Scenes scene gets that scene's intrinsics
-                    query = _query_for_file(name, Path(image), self._scene_cache)
-                rgb, exif_focal = read_image(Path(image))
-            h, w = rgb.shape[:2]
-            if K is not None:
-                K = np.asarray(K, dtype=np.float64)
-                if K.shape != (3, 3):
-                    raise InputError(f"{name}: K must be a 3x3 matrix, got shape {K.shape}")
-                check_intrinsics(K, w, h, f"{name}: intrinsics (given)")
-                source = "given"
-            else:
-                K, source = self.intrinsics(query, w, h, exif_focal, name)
+            q = prepare_query(image, self.camera, self.model.K, self.model.train_size, K=K, name=name, query=query,
+                              cache=self._scene_cache)
         except InputError as e:
+            name = name or ("<array>" if isinstance(image, np.ndarray) else str(image))
             return LocalizationResult(name, "failed", str(e), time_ms=1000 * (time.perf_counter() - t0), bad_input=True)
         with one_blas_thread():  # numpy's idle BLAS threads would spin on the cores torch needs
-            return self._solve(rgb, K, source, name, t0)
+            return self._solve(q.rgb, q.K, q.intrinsics_source, q.name, t0)
 
     def _solve(self, rgb: np.ndarray, K: np.ndarray, source: str, name: str, t0: float) -> LocalizationResult:
-        from sceneloc.localization.pnp import ROBUST_SCALE, refine_lm, refine_robust, solve_pose
-        from sceneloc.network.predict import predict_query
-
         h, w = rgb.shape[:2]
         use_kf = self.refine == "keyframes"
         t1 = time.perf_counter()
@@ -260,11 +209,6 @@ class Localizer:
         out) the unpolished pose let through 135-190 gated matches of which 28-33 agreed, too few, and the
         polished one 217-233 with 72-76.
         """
-        import cv2
-
-        from sceneloc.localization.keyframes import refine_pose
-        from sceneloc.network.keyframes import detect, orb
-
         t = time.perf_counter()
         if self._orb is None:
             # the keyframes' scales; 600 corners instead of 1000: 8 ms less, median 0.089 cm instead of 0.067
@@ -279,10 +223,8 @@ class Localizer:
             if again.ok and (again.confident or not kr.ok or again.inliers > kr.inliers):
                 kr = again
         t_polish = res.time_ms_ransac - t_polish  # counted as the network's, not the keyframes'
-        if kr.ok:
-            dist = float(np.linalg.norm(camera_center(kr.cam_from_world) - self._center))
-            if dist > MAX_CENTER_DISTANCE_SCALES * self._scale:
-                kr.ok = False
+        if kr.ok and self._too_far(kr.cam_from_world):
+            kr.ok = False
         if kr.ok:
             res.status, res.reason, res.cam_from_world = "ok", "", kr.cam_from_world
             res.refinement, res.keyframe_mode, res.keyframe_inliers = "keyframes", kr.mode, kr.inliers
@@ -291,12 +233,15 @@ class Localizer:
         res.time_ms_keyframes = 1000 * (time.perf_counter() - t) - t_polish
         return kr.ok
 
-    def _implausible(self, r, xyz: np.ndarray) -> str:
-        """Why a RANSAC pose cannot be trusted given the scene's size, or "" when it can."""
-        from sceneloc.localization.pnp import inlier_spread
+    def _too_far(self, cam_from_world: np.ndarray) -> float | None:
+        """The camera's distance from the scene centre (m) where it is implausibly far, else None."""
+        dist = float(np.linalg.norm(camera_center(cam_from_world) - self._center))
+        return dist if dist > MAX_CENTER_DISTANCE_SCALES * self._scale else None
 
-        dist = float(np.linalg.norm(camera_center(r.cam_from_world) - self._center))
-        if dist > MAX_CENTER_DISTANCE_SCALES * self._scale:
+    def _implausible(self, r: PnPResult, xyz: np.ndarray) -> str:
+        """Why a RANSAC pose cannot be trusted given the scene's size, or "" when it can."""
+        dist = self._too_far(r.cam_from_world)
+        if dist:
             return f"implausible pose: camera {dist:.1f} m from the scene centre (scene radius about {self._scale:.1f} m)"
         spread, _ = inlier_spread(xyz[r.inlier_mask], r.cam_from_world)
         if spread < MIN_SPREAD_SCALES * self._scale:
@@ -308,8 +253,6 @@ class Localizer:
 
 def _pick_precision(precision: str, model, device, path: Path) -> str:
     """"int8" or "fp32" for a Localizer (see its docstring); InputError when "int8" cannot be had."""
-    from sceneloc.network import int8
-
     if precision not in PRECISIONS:
         raise InputError(f"precision {precision!r}: must be one of {', '.join(PRECISIONS)}")
     why = ("the model file has no int8 calibration (trained by an older sceneloc)" if not model.meta.get("int8")
@@ -338,131 +281,9 @@ def _pick_refinement(refine: str, model, path: Path) -> str:
     return "keyframes" if refine != "none" and model.keyframes is not None else "none"
 
 
-def _check_array(image: np.ndarray) -> np.ndarray:
-    if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8 or min(image.shape[:2]) < 8:
-        raise InputError(f"image array must be RGB uint8 (h, w, 3) of at least 8x8 pixels, "
-                         f"got {image.dtype} {image.shape}")
-    return image
-
-
 # --- output ----------------------------------------------------------------------------------------
-
-def _fmt(x: float) -> str:
-    return repr(float(x))  # shortest text that reads back to the same double
-
-
-def txt_lines(results: list[LocalizationResult]) -> list[str]:
-    """``name qw qx qy qz tx ty tz`` (cam_from_world) for every localized image; failed ones are left out."""
-    lines = []
-    for r in results:
-        if r.cam_from_world is None:
-            continue
-        q = quat_wxyz_from_matrix(r.cam_from_world[:3, :3])
-        lines.append(" ".join([r.image, *map(_fmt, q), *map(_fmt, r.cam_from_world[:3, 3])]))
-    return lines
-
-
-def to_json(results: list[LocalizationResult], model_path: str, threshold_px: float, precision: str | None = None,
-            refine: str | None = None) -> dict:
-    return {"format": OUTPUT_FORMAT, "version": OUTPUT_VERSION, "model": str(model_path),
-            "threshold_px_at_640": threshold_px, "precision": precision, "refine": refine, "localized": sum(r.ok for r in results), "images": len(results),
-            "results": [r.to_dict() for r in results]}
-
-
-def table(results: list[LocalizationResult]) -> str:
-    """A short human-readable table (cm, degrees are not needed here: centre in metres). ``keyframes``: the
-    keyframe pose's inliers and how its keyframes were chosen, or - where the pose is the network's."""
-    rows = [("image", "status", "inliers", "ratio", "err px", "keyframes", "centre x y z (m)", "ms", "reason")]
-    for r in results:
-        c = r.camera_center
-        rows.append((r.image, r.status, str(r.inliers) if r.points else "-", f"{r.inlier_ratio:.2f}" if r.points else "-",
-                     f"{r.reprojection_error_px:.2f}" if math.isfinite(r.reprojection_error_px) else "-",
-                     f"{r.keyframe_inliers} ({r.keyframe_mode})" if r.refinement else "-",
-                     " ".join(f"{v:+.3f}" for v in c) if c is not None else "-", f"{r.time_ms:.0f}", r.reason))
-    widths = [max(len(row[i]) for row in rows) for i in range(len(rows[0]) - 1)]
-    return "\n".join("  ".join(v.ljust(wd) for v, wd in zip(row[:-1], widths)) + "  " + row[-1] for row in rows)
 
 
 # --- CLI -------------------------------------------------------------------------------------------
 
-def add_parser(sub) -> None:
-    from sceneloc.cli.main import add_device_argument
 
-    p = sub.add_parser("localize", help="camera poses of photos from a trained model",
-                       description="Localize images with a trained sceneloc model: scene coordinates, RANSAC PnP, "
-                                   "refinement. Output format: docs/formats/localization_output.md.",
-                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("model", help="model file written by `sceneloc train`")
-    p.add_argument("images", nargs="+", metavar="IMAGE",
-                   help="image files, folders of images, 7-Scenes sequence folders (colour frames) or scene folders "
-                        "(test split)")
-    cam = p.add_mutually_exclusive_group()
-    cam.add_argument("--focal", type=float, help="focal length in pixels of the given images (principal point at "
-                                                 "the centre); default: scene intrinsics, EXIF, or the model's camera")
-    cam.add_argument("--intrinsics", metavar="FX,FY,CX,CY", help="intrinsics in pixels of the given images")
-    p.add_argument("--out", help="output file (written atomically); without it a table is printed")
-    p.add_argument("--format", choices=["json", "txt"], help="output format (default: from --out's suffix, else json)")
-    p.add_argument("--threshold", type=float, default=DEFAULT_THRESHOLD_PX,
-                   help="RANSAC inlier threshold in pixels at 640-pixel image width (scaled to each image)")
-    p.add_argument("--iterations", type=int, default=None, help="maximum RANSAC iterations (default 1000)")
-    p.add_argument("--min-inlier-ratio", type=float, default=DEFAULT_MIN_INLIER_RATIO,
-                   help="fewer inliers than this fraction of the network's cells: failed (chance level)")
-    p.add_argument("--threads", type=int, default=None,
-                   help="CPU threads for the network (default: torch's choice); on cores shared with other jobs "
-                        "1 can be much faster (benchmarks/bench_localize.py)")
-    p.add_argument("--precision", choices=PRECISIONS, default="auto",
-                   help="the encoder's arithmetic: auto = int8 on a CPU when the model has its calibration "
-                        "(faster, within about a frame in 300 of fp32's accuracy), else fp32")
-    p.add_argument("--refine", choices=REFINEMENTS, default="auto",
-                   help="auto = refine each pose with ORB matches against the model's keyframes where it has them "
-                        "(more precise, and finds poses the network missed), none = the network's pose only")
-    add_device_argument(p)
-    p.set_defaults(func=run)
-
-
-def run(args) -> int:
-    from tqdm import tqdm
-
-    if args.threads is not None:
-        if args.threads < 1:
-            raise InputError(f"--threads {args.threads}: must be at least 1")
-        import torch
-
-        torch.set_num_threads(args.threads)
-
-    if args.focal is not None and not (math.isfinite(args.focal) and args.focal > 0):
-        raise InputError(f"--focal {args.focal:g}: must be a positive number of pixels")
-    if not (math.isfinite(args.threshold) and args.threshold > 0):
-        raise InputError(f"--threshold {args.threshold:g}: must be a positive number of pixels")
-    camera = CameraOption(focal=args.focal, K=parse_intrinsics(args.intrinsics) if args.intrinsics else None)
-    fmt = args.format or ("txt" if args.out and args.out.lower().endswith(".txt") else "json")
-    queries = gather_queries(args.images)
-    if not 0 <= args.min_inlier_ratio < 1:
-        raise InputError(f"--min-inlier-ratio {args.min_inlier_ratio:g}: must be in [0, 1)")
-    loc = Localizer(args.model, device=args.device, threshold_px=args.threshold, iterations=args.iterations,
-                    min_inlier_ratio=args.min_inlier_ratio, camera=camera, precision=args.precision,
-                    refine=args.refine)
-    results = []
-    show = len(queries) > 1 and sys.stderr.isatty()
-    for q in tqdm(queries, desc="localize", unit="img", disable=not show):
-        results.append(loc.localize(q.path, name=q.name, query=q))
-    bad = [r for r in results if r.bad_input]
-    if len(bad) == len(results):
-        more = f" (and {len(bad) - 1} more images failed the same way or similarly)" if len(bad) > 1 else ""
-        raise InputError(f"{bad[0].reason}{more}")
-    for r in bad:
-        print(f"sceneloc: warning: {r.reason}", file=sys.stderr)
-    n_ok = sum(r.ok for r in results)
-    if args.out:
-        text = json.dumps(to_json(results, args.model, args.threshold, loc.precision, loc.refine), indent=1) + "\n" if fmt == "json" else \
-            "".join(line + "\n" for line in txt_lines(results))
-        write_text_atomic(args.out, text)
-        print(f"localized {n_ok}/{len(results)} images -> {args.out}")
-    elif args.format == "json":
-        print(json.dumps(to_json(results, args.model, args.threshold, loc.precision, loc.refine), indent=1))
-    elif args.format == "txt":
-        print("\n".join(txt_lines(results)))
-    else:
-        print(table(results))
-        print(f"localized {n_ok}/{len(results)} images")
-    return 0

@@ -12,6 +12,7 @@ import struct
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from sceneloc.errors import InputError
@@ -181,8 +182,6 @@ def _query_for_file(name: str, path: Path, cache: dict) -> Query:
 
 def read_image(path: Path) -> tuple[np.ndarray, float | None]:
     """RGB uint8 and the EXIF focal length in pixels (None without one). EXIF orientation is applied."""
-    import cv2
-
     if not path.is_file():
         raise InputError(f"{path}: no such image file")
     exif = None
@@ -200,4 +199,67 @@ def read_image(path: Path) -> tuple[np.ndarray, float | None]:
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB), focal
 
 
-# --- the localizer ---------------------------------------------------------------------------------
+
+@dataclass
+class PreparedQuery:
+    """An image ready for the network: its name, RGB pixels, intrinsics and where they came from."""
+
+    name: str
+    rgb: np.ndarray  # (h, w, 3) uint8
+    K: np.ndarray  # in pixels of ``rgb``
+    intrinsics_source: str  # "given", "cli", "scene", "exif" or "model"
+
+
+def prepare_query(image: str | Path | np.ndarray, camera: CameraOption, model_K: np.ndarray,
+                  model_size: tuple[int, int], K: np.ndarray | None = None, name: str | None = None,
+                  query: Query | None = None, cache: dict | None = None) -> PreparedQuery:
+    """The one step from an image (a path or an RGB uint8 array) to pixels and checked intrinsics.
+
+    Intrinsics, first found first: ``K`` from the caller, the command line (``camera``), the image's 7-Scenes
+    scene, EXIF, else the training camera (``model_K`` at ``model_size``) where the aspect ratio allows. A
+    scene's calibration comes before EXIF: EXIF gives the nominal lens focal length only. InputError on bad input.
+    """
+    if name is None:
+        name = "<array>" if isinstance(image, np.ndarray) else str(image)
+    if isinstance(image, np.ndarray):
+        rgb, exif_focal = _check_array(image), None
+    else:
+        if query is None:  # a frame of a 7-Scenes scene gets that scene's intrinsics
+            query = _query_for_file(name, Path(image), {} if cache is None else cache)
+        rgb, exif_focal = read_image(Path(image))
+    h, w = rgb.shape[:2]
+    if K is not None:
+        K = np.asarray(K, dtype=np.float64)
+        if K.shape != (3, 3):
+            raise InputError(f"{name}: K must be a 3x3 matrix, got shape {K.shape}")
+        check_intrinsics(K, w, h, f"{name}: intrinsics (given)")
+        return PreparedQuery(name, rgb, K, "given")
+    K, source = _intrinsics(camera, model_K, model_size, query, w, h, exif_focal, name)
+    return PreparedQuery(name, rgb, K, source)
+
+
+def _intrinsics(camera: CameraOption, model_K: np.ndarray, model_size: tuple[int, int], query: Query | None,
+                width: int, height: int, exif_focal: float | None, what: str) -> tuple[np.ndarray, str]:
+    K = camera.for_image(width, height)
+    source = "cli"
+    if K is None and query is not None and query.scene_K is not None:
+        sw, sh = query.scene_size
+        K, source = scale_intrinsics(query.scene_K, width / sw, height / sh), "scene"
+    if K is None and exif_focal is not None:
+        K, source = intrinsics_matrix(exif_focal, exif_focal, width / 2, height / 2), "exif"
+    if K is None:
+        K, source = model_intrinsics(model_K, model_size, width, height), "model"
+    if K is None:
+        tw, th = model_size
+        raise InputError(f"{what}: no intrinsics for this {width}x{height} image (no EXIF focal length, and the "
+                         f"model's training camera is {tw}x{th}, another aspect ratio); pass --focal F or "
+                         f"--intrinsics fx,fy,cx,cy")
+    check_intrinsics(K, width, height, f"{what}: intrinsics ({source})")
+    return K, source
+
+
+def _check_array(image: np.ndarray) -> np.ndarray:
+    if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8 or min(image.shape[:2]) < 8:
+        raise InputError(f"image array must be RGB uint8 (h, w, 3) of at least 8x8 pixels, "
+                         f"got {image.dtype} {image.shape}")
+    return image

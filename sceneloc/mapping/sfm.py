@@ -15,6 +15,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pycolmap
+from tqdm import tqdm
 
 from sceneloc.errors import InputError
 from sceneloc.geometry import camera_center, from_rigid3d, pose_error, to_rigid3d
@@ -313,8 +314,6 @@ def run_mapper(db_path: Path, image_root: Path, work: Path, mapper: str, n_image
     incremental mapping is multi-threaded and not repeatable, and its two tries register anything from
     2 to 29 of 29 images from run to run, where global mapping registers all of them.
     """
-    from tqdm import tqdm
-
     log = []
     best = None
     attempts = ["default", "relaxed", "global"] if mapper == "incremental" else ["global"]

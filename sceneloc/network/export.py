@@ -6,20 +6,20 @@ metadata), so the cloud can be overlaid on the scene's own geometry to see where
 """
 from __future__ import annotations
 
-import argparse
 from pathlib import Path
 
 import numpy as np
 
 from sceneloc.errors import InputError
 from sceneloc.files import write_bytes_atomic
+from sceneloc.network.model_file import load_model
+from sceneloc.network.predict import predict_coords
+from sceneloc.runtime import pick_device
 from sceneloc.scenes.sevenscenes import load_scene
 
 
 def scene_point_cloud(model, scene, max_frames: int = 100, split: str = "train") -> tuple[np.ndarray, np.ndarray]:
     """(xyz_n3 world metres, rgb_n3 uint8) predicted for up to ``max_frames`` frames spread over ``split``."""
-    from sceneloc.network.predict import predict_coords
-
     frames = scene.split(split) or scene.train + scene.test
     if not frames:
         raise InputError(f"{scene.root}: scene has no frames")
@@ -51,9 +51,6 @@ def write_ply(path: Path, xyz_n3: np.ndarray, rgb_n3: np.ndarray) -> None:
 def export_point_cloud(model_path: str | Path, out: str | Path, scene: str | Path | None = None,
                        max_frames: int = 100, device: str = "auto", split: str = "train") -> int:
     """Write the model's view of ``scene`` (default: its training scene) to ``out`` (.ply). Returns the point count."""
-    from sceneloc.network.model_file import load_model
-    from sceneloc.runtime import pick_device
-
     out = Path(out)
     if out.suffix.lower() != ".ply":
         raise InputError(f"{out}: the point cloud is written as PLY; name the file *.ply")
@@ -71,24 +68,3 @@ def export_point_cloud(model_path: str | Path, out: str | Path, scene: str | Pat
     return len(xyz)
 
 
-def add_parser(sub) -> None:
-    from sceneloc.cli.main import add_device_argument
-
-    p = sub.add_parser("export", help="the scene as a coloured point cloud predicted by a model",
-                       description="Write the scene coordinates a model predicts for a scene's frames, coloured by "
-                                   "the image pixels, as a PLY point cloud.",
-                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("model", help="model file written by `sceneloc train`")
-    p.add_argument("out", help="output .ply file (written atomically)")
-    p.add_argument("--scene", help="7-Scenes-format scene folder (default: the model's training scene)")
-    p.add_argument("--split", choices=["train", "test"], default="train", help="which frames to use")
-    p.add_argument("--max-frames", type=int, default=100, help="frames to use, spread evenly over the split")
-    add_device_argument(p)
-    p.set_defaults(func=run)
-
-
-def run(args) -> int:
-    n = export_point_cloud(args.model, args.out, scene=args.scene, max_frames=args.max_frames, device=args.device,
-                           split=args.split)
-    print(f"wrote {args.out} ({n} points)")
-    return 0

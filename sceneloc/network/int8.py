@@ -13,6 +13,7 @@ import copy
 import warnings
 
 import torch
+import torch.ao.quantization as tq
 from torch import nn
 
 ENGINE = "onednn"
@@ -33,8 +34,6 @@ def _split(fused_encoder: nn.Module) -> tuple[nn.Sequential, list[nn.Conv2d]]:
 
 
 def _build(fused_encoder: nn.Module, activation_qconfigs: list | None):
-    import torch.ao.quantization as tq
-
     torch.backends.quantized.engine = ENGINE
     before, convs = _split(fused_encoder)
     body = nn.Sequential(*[m for c in convs for m in (c, nn.ReLU())])
@@ -75,7 +74,6 @@ def quantized_encoder(fused_encoder: nn.Module, record: dict) -> nn.Module:
     if len(record["activations"]) != len(fused_encoder.layers) - FIRST_LAYER + 1:
         raise ValueError(f"int8 record has {len(record['activations'])} activation ranges for "
                          f"{len(fused_encoder.layers)} encoder layers")
-    import torch.ao.quantization as tq
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")

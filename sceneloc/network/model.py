@@ -6,9 +6,12 @@ predicts coordinates relative to the scene's centre and scale, which are stored 
 """
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 import torch
 from torch import nn
+from torch.nn.utils.fusion import fuse_conv_bn_eval
 
 OUTPUT_STRIDE = 8
 
@@ -70,10 +73,6 @@ def fuse_conv_bn(module: nn.Module) -> nn.Module:
     feature map: on a 320x240 view the default encoder went from 38 to 32 ms and the whole network from 47 to
     43 ms (2 threads, AVX-512 CPU without bf16; ``benchmarks/bench_step.py --threads 2``). Used for queries and for building the feature buffer, never for training.
     """
-    import copy
-
-    from torch.nn.utils.fusion import fuse_conv_bn_eval
-
     fused = copy.deepcopy(module).eval()
     for seq in fused.modules():
         if isinstance(seq, nn.Sequential):

@@ -9,6 +9,7 @@ colour in every view.
 from __future__ import annotations
 
 import json
+import multiprocessing as mp
 import os
 import shutil
 import tempfile
@@ -378,7 +379,6 @@ def _rendered(room: Room, seed: int, room_size, K: np.ndarray, width: int, heigh
             for i, world_from_cam in enumerate(poses):
                 yield (s, i, *render(room, K, invert_rigid(world_from_cam), width, height))
         return
-    import multiprocessing as mp
 
     chunk = 25
     tasks, keys = [], []

@@ -13,9 +13,12 @@ from typing import Callable
 
 import cv2
 import numpy as np
+import pycolmap
 import torch
+from tqdm import tqdm
 
 from sceneloc.geometry import invert_rigid, to_rigid3d
+from sceneloc.mapping.build import load_map
 from sceneloc.network.keyframes import (
     MAX_KEYFRAMES,
     ORB_LEVELS,
@@ -28,6 +31,9 @@ from sceneloc.network.keyframes import (
     orb,
     view_distance,
 )
+from sceneloc.network.model import to_network_input
+from sceneloc.network.predict import resize_for_network
+from sceneloc.scenes.sevenscenes import is_scene_folder, load_scene, read_color
 
 # the nearest other keyframes, whose corners a keyframe's corners are matched with to triangulate them. On a 5-minute
 # model of the default room, 75 keyframes, 150 test frames: 3 partners gave 44.7k points and, by an earlier version,
@@ -54,8 +60,6 @@ def training_views(root: str | Path, use_depth: bool) -> tuple[list[View], bool]
     """The training views of a 7-Scenes-format scene or a ``sceneloc map`` folder (registered images), with
     their depth maps where ``use_depth`` and every view has one, and whether they are a photo collection (a map
     folder) rather than video; None for anything else."""
-    from sceneloc.scenes.sevenscenes import is_scene_folder, load_scene, read_color
-
     root = Path(root)
     if is_scene_folder(root):
         scene = load_scene(root)
@@ -63,8 +67,6 @@ def training_views(root: str | Path, use_depth: bool) -> tuple[list[View], bool]
         return [View(f.name, lambda f=f: scene.load_color(f), scene.K, f.world_from_cam,
                      (lambda f=f: scene.load_depth(f)) if depth else None) for f in scene.train], False
     if (root / "map.json").is_file():
-        from sceneloc.mapping.build import load_map
-
         m = load_map(root)
         return [View(im.name, lambda im=im: read_color(im.path), im.K, np.linalg.inv(im.cam_from_world))
                 for im in m.images if im.registered], True
@@ -82,11 +84,6 @@ def build_keyframes(root, encoder: torch.nn.Module, net_K: np.ndarray, max_keyfr
     ``use_depth`` and the views have them, else by :func:`triangulate`; ``Keyframes.lift`` says which. ORB
     looks at one scale in video (7-Scenes-format scenes), at ``ORB_LEVELS_PHOTOS`` in photo collections.
     """
-    from tqdm import tqdm
-
-    from sceneloc.network.model import to_network_input
-    from sceneloc.network.predict import resize_for_network
-
     found = training_views(root, use_depth) if max_keyframes > 0 else None
     if not found or not found[0]:
         return None
@@ -175,8 +172,6 @@ def triangulate(views: list[View], corners: list[tuple[np.ndarray, np.ndarray, i
 def _sampson_px(uv1: np.ndarray, uv2: np.ndarray, K1: np.ndarray, K2: np.ndarray,
                 cam2_from_cam1: np.ndarray) -> np.ndarray:
     """Sampson distances (px) of matches uv1 <-> uv2 under the fundamental matrix of the two views' relative pose."""
-    import pycolmap
-
     E = pycolmap.essential_matrix_from_pose(to_rigid3d(cam2_from_cam1))
     F = np.linalg.inv(K2).T @ E @ np.linalg.inv(K1)
     return np.sqrt(np.asarray(pycolmap.compute_squared_sampson_error(uv1, uv2, F)))
@@ -185,8 +180,6 @@ def _sampson_px(uv1: np.ndarray, uv2: np.ndarray, K1: np.ndarray, K2: np.ndarray
 def _triangulate_one(obs: list[tuple[int, int]], corners, rays, views: list[View], cam_from_world: list[np.ndarray],
                      max_px: float) -> np.ndarray | None:
     """The world point of observations (view, corner), or None where it fails a check of :func:`triangulate`."""
-    import pycolmap
-
     for _ in range(2):  # once with all views, once more without those that disagree
         X = pycolmap.triangulate_multi_view_point([cam_from_world[k][:3] for k, _ in obs],
                                                   np.array([rays[k][c] for k, c in obs]))

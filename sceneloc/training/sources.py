@@ -1,4 +1,5 @@
-"""Training views from a ``sceneloc map`` folder: registered images, their poses, and SfM points with tracks."""
+"""Where training views come from: a 7-Scenes-format scene (its training split, depth where present) or a
+``sceneloc map`` folder (registered images, their poses, and SfM points with tracks)."""
 from __future__ import annotations
 
 from concurrent.futures import ThreadPoolExecutor
@@ -10,15 +11,14 @@ from tqdm import tqdm
 
 from sceneloc.errors import InputError
 from sceneloc.geometry import scale_intrinsics
-from sceneloc.scenes.sevenscenes import read_color
-from sceneloc.training.trainset import SPARSE_CELL, TrainingSet, training_size
+from sceneloc.mapping.build import load_map
+from sceneloc.scenes.sevenscenes import is_scene_folder, load_scene, read_color
+from sceneloc.training.trainset import SPARSE_CELL, TrainingSet, gray, resize, training_size
 
 
 def from_map_folder(root: Path, supervision: str = "auto", scale: float | None = 1.0, target_width: int = 320,
                     progress: bool = True) -> TrainingSet:
     """Registered images of a map, resized to one size; SfM points rasterised per view, tracks kept."""
-    from sceneloc.mapping.build import load_map
-
     m = load_map(root)
     regs = [i for i, im in enumerate(m.images) if im.registered]
     if len(regs) < 2:
@@ -78,3 +78,57 @@ def from_map_folder(root: Path, supervision: str = "auto", scale: float | None =
                        cam_from_world=np.stack([m.images[i].cam_from_world for i in regs]),
                        names=[m.images[i].name for i in regs], supervision=supervision,
                        sparse_xyz=sparse_xyz, sparse_id=sparse_id, tracks=tracks)
+
+
+def from_scene(root: Path, supervision: str = "auto", scale: float | None = 1.0, target_width: int = 320,
+               progress: bool = True) -> TrainingSet:
+    """Training split of a 7-Scenes-format scene."""
+    scene = load_scene(root)
+    frames = scene.train
+    if not frames:
+        raise InputError(f"{root}: the scene has no training frames (TrainSplit.txt missing or empty)")
+    has_depth = all(f.depth_path is not None for f in frames)
+    if supervision == "auto":
+        supervision = "depth" if has_depth else "none"
+    if supervision == "depth" and not has_depth:
+        missing = sum(f.depth_path is None for f in frames)
+        raise InputError(f"{root}: --supervision depth, but {missing} of {len(frames)} training frames have no depth")
+    if supervision == "sfm":
+        raise InputError(f"{root}: --supervision sfm needs a map folder: run `sceneloc map {root} MAP --poses-from {root}` "
+                         "and train on MAP")
+
+    size = training_size(scene.width, scene.height, scale, target_width)
+
+    def load(f):
+        rgb = scene.load_color(f)
+        if rgb.shape[:2] != (scene.height, scene.width):
+            raise InputError(f"{f.color_path}: image is {rgb.shape[1]}x{rgb.shape[0]}, the scene's first frame "
+                             f"{scene.width}x{scene.height}")
+        g = resize(gray(rgb), size, cv2.INTER_AREA)
+        if supervision != "depth":
+            return g, None
+        d = resize(scene.load_depth(f), size, cv2.INTER_NEAREST)
+        return g, np.clip(np.round(d * 1000), 0, 65535).astype(np.uint16)
+
+    with ThreadPoolExecutor(2) as pool:
+        loaded = list(tqdm(pool.map(load, frames), total=len(frames), desc="train: loading views", unit="view",
+                           disable=not progress))
+    K = scale_intrinsics(scene.K, size[0] / scene.width, size[1] / scene.height)
+    return TrainingSet(images=[g for g, _ in loaded], Ks=np.repeat(K[None], len(frames), 0),
+                       cam_from_world=np.stack([f.cam_from_world for f in frames]), names=[f.name for f in frames],
+                       supervision=supervision,
+                       depth_mm=np.stack([d for _, d in loaded]) if supervision == "depth" else None)
+
+
+def load_training_set(source: str | Path, supervision: str = "auto", scale: float | None = 1.0,
+                      target_width: int = 320, progress: bool = True) -> TrainingSet:
+    """Training views of a scene or map folder, at ``scale`` (None: about ``target_width`` pixels wide)."""
+    source = Path(source)
+    if not source.is_dir():
+        raise InputError(f"{source}: no such folder")
+    if (source / "map.json").exists():
+        return from_map_folder(source, supervision=supervision, scale=scale, target_width=target_width,
+                               progress=progress)
+    if is_scene_folder(source):
+        return from_scene(source, supervision=supervision, scale=scale, target_width=target_width, progress=progress)
+    raise InputError(f"{source}: neither a 7-Scenes-format scene nor a `sceneloc map` folder (no map.json)")

@@ -6,18 +6,13 @@ pixel the cell stands for, so augmentation never has to touch them.
 """
 from __future__ import annotations
 
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import cv2
 import numpy as np
 import torch
-from tqdm import tqdm
 
-from sceneloc.errors import InputError
-from sceneloc.geometry import camera_center, scale_intrinsics
-from sceneloc.scenes.sevenscenes import is_scene_folder, load_scene
+from sceneloc.geometry import camera_center
 
 SPARSE_CELL = 4  # SfM points are rasterised on a grid of this many pixels
 
@@ -117,67 +112,13 @@ def training_size(width: int, height: int, scale: float | None, target_width: in
     return max(8, int(round(width * s))), max(8, int(round(height * s)))
 
 
-def _resize(img: np.ndarray, size: tuple[int, int], interp) -> np.ndarray:
+def resize(img: np.ndarray, size: tuple[int, int], interp) -> np.ndarray:
     if (img.shape[1], img.shape[0]) == size:
         return img
     return cv2.resize(img, size, interpolation=interp)
 
 
-def _gray(rgb: np.ndarray) -> np.ndarray:
+def gray(rgb: np.ndarray) -> np.ndarray:
     return cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
 
 
-def from_scene(root: Path, supervision: str = "auto", scale: float | None = 1.0, target_width: int = 320,
-               progress: bool = True) -> TrainingSet:
-    """Training split of a 7-Scenes-format scene."""
-    scene = load_scene(root)
-    frames = scene.train
-    if not frames:
-        raise InputError(f"{root}: the scene has no training frames (TrainSplit.txt missing or empty)")
-    has_depth = all(f.depth_path is not None for f in frames)
-    if supervision == "auto":
-        supervision = "depth" if has_depth else "none"
-    if supervision == "depth" and not has_depth:
-        missing = sum(f.depth_path is None for f in frames)
-        raise InputError(f"{root}: --supervision depth, but {missing} of {len(frames)} training frames have no depth")
-    if supervision == "sfm":
-        raise InputError(f"{root}: --supervision sfm needs a map folder: run `sceneloc map {root} MAP --poses-from {root}` "
-                         "and train on MAP")
-
-    size = training_size(scene.width, scene.height, scale, target_width)
-
-    def load(f):
-        rgb = scene.load_color(f)
-        if rgb.shape[:2] != (scene.height, scene.width):
-            raise InputError(f"{f.color_path}: image is {rgb.shape[1]}x{rgb.shape[0]}, the scene's first frame "
-                             f"{scene.width}x{scene.height}")
-        g = _resize(_gray(rgb), size, cv2.INTER_AREA)
-        if supervision != "depth":
-            return g, None
-        d = _resize(scene.load_depth(f), size, cv2.INTER_NEAREST)
-        return g, np.clip(np.round(d * 1000), 0, 65535).astype(np.uint16)
-
-    with ThreadPoolExecutor(2) as pool:
-        loaded = list(tqdm(pool.map(load, frames), total=len(frames), desc="train: loading views", unit="view",
-                           disable=not progress))
-    K = scale_intrinsics(scene.K, size[0] / scene.width, size[1] / scene.height)
-    return TrainingSet(images=[g for g, _ in loaded], Ks=np.repeat(K[None], len(frames), 0),
-                       cam_from_world=np.stack([f.cam_from_world for f in frames]), names=[f.name for f in frames],
-                       supervision=supervision,
-                       depth_mm=np.stack([d for _, d in loaded]) if supervision == "depth" else None)
-
-
-def load_training_set(source: str | Path, supervision: str = "auto", scale: float | None = 1.0,
-                      target_width: int = 320, progress: bool = True) -> TrainingSet:
-    """Training views of a scene or map folder, at ``scale`` (None: about ``target_width`` pixels wide)."""
-    source = Path(source)
-    if not source.is_dir():
-        raise InputError(f"{source}: no such folder")
-    if (source / "map.json").exists():
-        from sceneloc.training.sources import from_map_folder
-
-        return from_map_folder(source, supervision=supervision, scale=scale, target_width=target_width,
-                               progress=progress)
-    if is_scene_folder(source):
-        return from_scene(source, supervision=supervision, scale=scale, target_width=target_width, progress=progress)
-    raise InputError(f"{source}: neither a 7-Scenes-format scene nor a `sceneloc map` folder (no map.json)")

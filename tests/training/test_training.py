@@ -127,7 +127,7 @@ def test_head_flat_equals_head_convolutions():
 def test_buffer_cells_carry_their_source_pixels(tiny_scene):
     from sceneloc.network.model import SceneCoordNet
     from sceneloc.training.buffer import build_buffer
-    from sceneloc.training.trainset import load_training_set
+    from sceneloc.training.sources import load_training_set
 
     ts = load_training_set(tiny_scene, progress=False)
     buf = build_buffer(SceneCoordNet().encoder, ts, torch.device("cpu"), passes=2, progress=False)
@@ -151,7 +151,7 @@ def test_buffer_time_cap_keeps_views_from_the_whole_scene(tiny_scene):
     """max_seconds=0 stops after the minimum of 8 views, drawn from across the sequence, all unaugmented."""
     from sceneloc.network.model import SceneCoordNet
     from sceneloc.training.buffer import build_buffer
-    from sceneloc.training.trainset import load_training_set
+    from sceneloc.training.sources import load_training_set
 
     ts = load_training_set(tiny_scene, progress=False)
     assert len(ts.images) > 8
@@ -167,7 +167,7 @@ def test_augmented_crops_keep_their_source_pixels(tiny_scene, monkeypatch, tilt_
     also through a perspective (tilt) warp."""
     import cv2
 
-    from sceneloc.training.trainset import load_training_set
+    from sceneloc.training.sources import load_training_set
 
     ts = load_training_set(tiny_scene, progress=False)
     monkeypatch.setattr(training, "_crop_affine", lambda rng, W, H, crop: _forced_affine(W, H, crop))
@@ -204,7 +204,7 @@ def test_map_folder_targets_and_tracks_agree_with_geometry(tiny_scene, tmp_path)
     view a track offers sees the same point at the pixel recorded there (the multi-view loss's input)."""
     from sceneloc.geometry import project
     from sceneloc.mapping.build import map_images
-    from sceneloc.training.trainset import load_training_set
+    from sceneloc.training.sources import load_training_set
 
     map_images(tiny_scene, tmp_path / "map", poses_from=tiny_scene)
     ts = load_training_set(tmp_path / "map", progress=False)

@@ -1,0 +1,101 @@
+"""``sceneloc localize MODEL IMAGE...``: camera poses of photos from a trained model."""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+
+from tqdm import tqdm
+
+from sceneloc.cli.common import add_device_argument
+from sceneloc.errors import InputError
+from sceneloc.files import write_text_atomic
+from sceneloc.localization.localizer import (
+    DEFAULT_MIN_INLIER_RATIO,
+    DEFAULT_THRESHOLD_PX,
+    PRECISIONS,
+    REFINEMENTS,
+    Localizer,
+)
+from sceneloc.localization.output import table, to_json, txt_lines
+from sceneloc.localization.queries import CameraOption, gather_queries, parse_intrinsics
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("localize", help="camera poses of photos from a trained model",
+                       description="Localize images with a trained sceneloc model: scene coordinates, RANSAC PnP, "
+                                   "refinement. Output format: docs/formats/localization_output.md.",
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("model", help="model file written by `sceneloc train`")
+    p.add_argument("images", nargs="+", metavar="IMAGE",
+                   help="image files, folders of images, 7-Scenes sequence folders (colour frames) or scene folders "
+                        "(test split)")
+    cam = p.add_mutually_exclusive_group()
+    cam.add_argument("--focal", type=float, help="focal length in pixels of the given images (principal point at "
+                                                 "the centre); default: scene intrinsics, EXIF, or the model's camera")
+    cam.add_argument("--intrinsics", metavar="FX,FY,CX,CY", help="intrinsics in pixels of the given images")
+    p.add_argument("--out", help="output file (written atomically); without it a table is printed")
+    p.add_argument("--format", choices=["json", "txt"], help="output format (default: from --out's suffix, else json)")
+    p.add_argument("--threshold", type=float, default=DEFAULT_THRESHOLD_PX,
+                   help="RANSAC inlier threshold in pixels at 640-pixel image width (scaled to each image)")
+    p.add_argument("--iterations", type=int, default=None, help="maximum RANSAC iterations (default 1000)")
+    p.add_argument("--min-inlier-ratio", type=float, default=DEFAULT_MIN_INLIER_RATIO,
+                   help="fewer inliers than this fraction of the network's cells: failed (chance level)")
+    p.add_argument("--threads", type=int, default=None,
+                   help="CPU threads for the network (default: torch's choice); on cores shared with other jobs "
+                        "1 can be much faster (benchmarks/bench_localize.py)")
+    p.add_argument("--precision", choices=PRECISIONS, default="auto",
+                   help="the encoder's arithmetic: auto = int8 on a CPU when the model has its calibration "
+                        "(faster, within about a frame in 300 of fp32's accuracy), else fp32")
+    p.add_argument("--refine", choices=REFINEMENTS, default="auto",
+                   help="auto = refine each pose with ORB matches against the model's keyframes where it has them "
+                        "(more precise, and finds poses the network missed), none = the network's pose only")
+    add_device_argument(p)
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    if args.threads is not None:
+        if args.threads < 1:
+            raise InputError(f"--threads {args.threads}: must be at least 1")
+        import torch
+
+        torch.set_num_threads(args.threads)
+
+    if args.focal is not None and not (math.isfinite(args.focal) and args.focal > 0):
+        raise InputError(f"--focal {args.focal:g}: must be a positive number of pixels")
+    if not (math.isfinite(args.threshold) and args.threshold > 0):
+        raise InputError(f"--threshold {args.threshold:g}: must be a positive number of pixels")
+    camera = CameraOption(focal=args.focal, K=parse_intrinsics(args.intrinsics) if args.intrinsics else None)
+    fmt = args.format or ("txt" if args.out and args.out.lower().endswith(".txt") else "json")
+    queries = gather_queries(args.images)
+    if not 0 <= args.min_inlier_ratio < 1:
+        raise InputError(f"--min-inlier-ratio {args.min_inlier_ratio:g}: must be in [0, 1)")
+    loc = Localizer(args.model, device=args.device, threshold_px=args.threshold, iterations=args.iterations,
+                    min_inlier_ratio=args.min_inlier_ratio, camera=camera, precision=args.precision,
+                    refine=args.refine)
+    results = []
+    show = len(queries) > 1 and sys.stderr.isatty()
+    for q in tqdm(queries, desc="localize", unit="img", disable=not show):
+        results.append(loc.localize(q.path, name=q.name, query=q))
+    bad = [r for r in results if r.bad_input]
+    if len(bad) == len(results):
+        more = f" (and {len(bad) - 1} more images failed the same way or similarly)" if len(bad) > 1 else ""
+        raise InputError(f"{bad[0].reason}{more}")
+    for r in bad:
+        print(f"sceneloc: warning: {r.reason}", file=sys.stderr)
+    n_ok = sum(r.ok for r in results)
+    if args.out:
+        text = json.dumps(to_json(results, args.model, args.threshold, loc.precision, loc.refine), indent=1) + "\n" if fmt == "json" else \
+            "".join(line + "\n" for line in txt_lines(results))
+        write_text_atomic(args.out, text)
+        print(f"localized {n_ok}/{len(results)} images -> {args.out}")
+    elif args.format == "json":
+        print(json.dumps(to_json(results, args.model, args.threshold, loc.precision, loc.refine), indent=1))
+    elif args.format == "txt":
+        print("\n".join(txt_lines(results)))
+    else:
+        print(table(results))
+        print(f"localized {n_ok}/{len(results)} images")
+    return 0

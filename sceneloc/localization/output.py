@@ -1,0 +1,48 @@
+"""The localize stage's output files (docs/formats/localization_output.md): JSON, the field's text lines, a table."""
+from __future__ import annotations
+
+import math
+
+from sceneloc.geometry import quat_wxyz_from_matrix
+from sceneloc.localization.localizer import LocalizationResult
+
+OUTPUT_FORMAT = "sceneloc-localization"
+
+
+OUTPUT_VERSION = 1
+
+
+def _fmt(x: float) -> str:
+    return repr(float(x))  # shortest text that reads back to the same double
+
+
+def txt_lines(results: list[LocalizationResult]) -> list[str]:
+    """``name qw qx qy qz tx ty tz`` (cam_from_world) for every localized image; failed ones are left out."""
+    lines = []
+    for r in results:
+        if r.cam_from_world is None:
+            continue
+        q = quat_wxyz_from_matrix(r.cam_from_world[:3, :3])
+        lines.append(" ".join([r.image, *map(_fmt, q), *map(_fmt, r.cam_from_world[:3, 3])]))
+    return lines
+
+
+def to_json(results: list[LocalizationResult], model_path: str, threshold_px: float, precision: str | None = None,
+            refine: str | None = None) -> dict:
+    return {"format": OUTPUT_FORMAT, "version": OUTPUT_VERSION, "model": str(model_path),
+            "threshold_px_at_640": threshold_px, "precision": precision, "refine": refine, "localized": sum(r.ok for r in results), "images": len(results),
+            "results": [r.to_dict() for r in results]}
+
+
+def table(results: list[LocalizationResult]) -> str:
+    """A short human-readable table (cm, degrees are not needed here: centre in metres). ``keyframes``: the
+    keyframe pose's inliers and how its keyframes were chosen, or - where the pose is the network's."""
+    rows = [("image", "status", "inliers", "ratio", "err px", "keyframes", "centre x y z (m)", "ms", "reason")]
+    for r in results:
+        c = r.camera_center
+        rows.append((r.image, r.status, str(r.inliers) if r.points else "-", f"{r.inlier_ratio:.2f}" if r.points else "-",
+                     f"{r.reprojection_error_px:.2f}" if math.isfinite(r.reprojection_error_px) else "-",
+                     f"{r.keyframe_inliers} ({r.keyframe_mode})" if r.refinement else "-",
+                     " ".join(f"{v:+.3f}" for v in c) if c is not None else "-", f"{r.time_ms:.0f}", r.reason))
+    widths = [max(len(row[i]) for row in rows) for i in range(len(rows[0]) - 1)]
+    return "\n".join("  ".join(v.ljust(wd) for v, wd in zip(row[:-1], widths)) + "  " + row[-1] for row in rows)
