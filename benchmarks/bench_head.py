@@ -24,7 +24,7 @@ from sceneloc.benchmark.metrics import json_safe
 from sceneloc.network.model_file import load_model, save_model
 from sceneloc.scenes.sevenscenes import load_scene
 from sceneloc.training.sources import load_training_set
-from sceneloc.training.trainer import TrainConfig, _run_phase, new_state, phase_context, train
+from sceneloc.training.trainer import TrainConfig, run_phase, new_state, phase_context, train
 
 
 def parse_option(text: str) -> dict:
@@ -47,7 +47,7 @@ def head_phase(base: Path, scene: Path, out: Path, seconds: float, seed: int, **
     ts = load_training_set(scene, supervision=mf.meta["supervision"], scale=None, target_width=mf.meta["train_size"][0],
                            progress=False)
     state = new_state(("head", "e2e", "head"), phase=2)  # train()'s phases, from the head phase on the buffer
-    _run_phase("head", 2, net, phase_context(ts, cfg, torch.device("cpu")), state, seconds, None,
+    run_phase("head", 2, net, phase_context(ts, cfg, torch.device("cpu")), state, seconds, None,
                out.with_name(out.name + ".ckpt"), None, {"loss": [], "inl": []}, True)
     meta = dict(mf.meta, training=dict(mf.meta["training"], head_only=dict(options, seconds=seconds,
                                                                             steps=state["phase_steps"][2])))

@@ -29,7 +29,8 @@ from sceneloc.benchmark.metrics import json_safe
 from sceneloc.benchmark.sift import SiftBaseline
 from sceneloc.geometry import camera_center, pose_error
 from sceneloc.localization.localizer import Localizer
-from sceneloc.mapping.build import load_map, map_images
+from sceneloc.mapping.build import map_images
+from sceneloc.mapping.map_folder import load_map
 from sceneloc.scenes.sevenscenes import read_color
 from sceneloc.training.trainer import train
 

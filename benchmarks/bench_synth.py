@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from sceneloc.geometry import intrinsics_matrix, invert_rigid
-from sceneloc.scenes.synthetic import _write_frame, make_room, make_trajectory, render
+from sceneloc.scenes.synthetic import write_frame, make_room, make_trajectory, render
 
 
 def main() -> None:
@@ -38,7 +38,7 @@ def main() -> None:
             a = time.perf_counter()
             rgb, depth = render(room, K, invert_rigid(world_from_cam), args.width, args.height)
             b = time.perf_counter()
-            _write_frame(Path(tmp), i, rgb, depth, world_from_cam)
+            write_frame(Path(tmp), i, rgb, depth, world_from_cam)
             c = time.perf_counter()
             t_render.append(b - a)
             t_frame.append(c - a)

@@ -1,7 +1,8 @@
 """sceneloc: visual relocalization by scene coordinate regression.
 
-The API mirrors the CLI: ``map_images`` (map), ``train`` (train), ``Localizer`` (localize),
-``run_benchmark`` (benchmark). Imports are lazy so that ``import sceneloc`` stays light.
+The API mirrors the CLI: ``synth_scene`` (synth), ``map_images`` (map), ``train`` (train), ``Localizer``
+(localize), ``export_point_cloud`` (export), ``run_benchmark`` (benchmark). Imports are lazy so that
+``import sceneloc`` stays light (no torch until a network is needed; tests/test_package.py checks it).
 """
 from __future__ import annotations
 
@@ -10,12 +11,14 @@ import importlib
 __version__ = "0.1.0"
 
 _LAZY = {
-    "map_images": "sceneloc.mapping.build", "MapResult": "sceneloc.mapping.build", "load_map": "sceneloc.mapping.build",
-    "MapData": "sceneloc.mapping.build",
-    "train": "sceneloc.training.trainer", "TrainResult": "sceneloc.training.trainer",
+    "synth_scene": "sceneloc.scenes.synthetic", "load_scene": "sceneloc.scenes.sevenscenes",
+    "map_images": "sceneloc.mapping.build", "MapResult": "sceneloc.mapping.build",
+    "load_map": "sceneloc.mapping.map_folder", "MapData": "sceneloc.mapping.map_folder",
+    "train": "sceneloc.training.trainer", "TrainConfig": "sceneloc.training.config",
+    "TrainResult": "sceneloc.training.trainer",
     "Localizer": "sceneloc.localization.localizer", "LocalizationResult": "sceneloc.localization.localizer",
     "run_benchmark": "sceneloc.benchmark.run",
-    "synth_scene": "sceneloc.scenes.synthetic", "load_scene": "sceneloc.scenes.sevenscenes",
+    "export_point_cloud": "sceneloc.network.export",
 }
 
 

@@ -46,7 +46,7 @@ from sceneloc.network.model import (
 from sceneloc.runtime import autocast, pick_device
 from sceneloc.scenes.synthetic import is_rendered, synth_scene
 from sceneloc.training.sources import load_training_set
-from sceneloc.training.trainer import ARCH, _atomic_torch_save, _crop_affine
+from sceneloc.training.trainer import ARCH, atomic_torch_save, crop_affine
 from sceneloc.training.trainset import TrainingSet
 
 FIRST_SEED = 100  # seeds below are kept for evaluation scenes the encoder never saw
@@ -74,7 +74,7 @@ def warped_crop(ts: TrainingSet, i: int, rng, crop: int, gain: float, offset: fl
 
     ``centre``: the source pixel the crop's centre should land on (default: random)."""
     H, W = ts.images[i].shape
-    A = _crop_affine(rng, W, H, crop)
+    A = crop_affine(rng, W, H, crop)
     if centre is not None:
         A[:, 2] = np.asarray(centre) - A[:, :2] @ [crop / 2, crop / 2]
     M = np.hstack([A[:, :2], (A[:, :2] @ [0.5, 0.5] + A[:, 2] - 0.5)[:, None]])  # OpenCV pixel centres
@@ -195,7 +195,7 @@ def main() -> None:
         return min(1.0, max(state["elapsed"] / budget, state["step"] / args.iterations if args.iterations else 0.0))
 
     def save_ckpt():
-        _atomic_torch_save({"net": enc.state_dict(), "opt": opt.state_dict(), "state": state}, ckpt)
+        atomic_torch_save({"net": enc.state_dict(), "opt": opt.state_dict(), "state": state}, ckpt)
         save_encoder(str(out) + ".snapshot.pt", enc, {"arch": arch, "snapshot_step": state["step"]})
 
     bar = tqdm(total=1000, desc="pretrain: encoder",

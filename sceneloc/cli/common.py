@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 
 
@@ -14,3 +15,21 @@ class Parser(argparse.ArgumentParser):
 
 def add_device_argument(p: argparse.ArgumentParser) -> None:
     p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"], help="where the network runs")
+
+
+def add_config_arguments(p: argparse.ArgumentParser, cls, skip: tuple[str, ...] = (),
+                         defaults: dict | None = None) -> None:
+    """One flag per field of the config dataclass ``cls`` (``head_batch`` -> ``--head-batch``), with the field's
+    default (or ``defaults``' value), type, choices and help: the config is the options' one home."""
+    for f in dataclasses.fields(cls):
+        if f.name in skip:
+            continue
+        kind = f.metadata.get("type") or type(f.default)
+        kw = {"choices": list(f.metadata["choices"])} if f.metadata.get("choices") else {}
+        default = (defaults or {}).get(f.name, f.default)
+        p.add_argument(f"--{f.name.replace('_', '-')}", type=kind, default=default, help=f.metadata.get("help"), **kw)
+
+
+def config_values(args: argparse.Namespace, cls) -> dict:
+    """The fields of ``cls`` as parsed by :func:`add_config_arguments` (those present in ``args``)."""
+    return {f.name: getattr(args, f.name) for f in dataclasses.fields(cls) if hasattr(args, f.name)}

@@ -9,7 +9,7 @@ import numpy as np
 
 from sceneloc.errors import InputError
 from sceneloc.geometry import camera_center
-from sceneloc.mapping.build import describe_map
+from sceneloc.mapping.map_folder import describe_map
 from sceneloc.network.model_file import describe_model  # a model file
 from sceneloc.scenes.sevenscenes import is_scene_folder, list_scenes, load_scene
 

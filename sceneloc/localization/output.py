@@ -7,8 +7,6 @@ from sceneloc.geometry import quat_wxyz_from_matrix
 from sceneloc.localization.localizer import LocalizationResult
 
 OUTPUT_FORMAT = "sceneloc-localization"
-
-
 OUTPUT_VERSION = 1
 
 

@@ -20,14 +20,9 @@ import numpy as np
 import pycolmap
 
 from sceneloc.errors import InputError
-from sceneloc.files import write_text_atomic
-from sceneloc.geometry import camera_center, from_rigid3d, quat_wxyz_from_matrix
 from sceneloc.mapping import sfm
+from sceneloc.mapping.map_folder import map_document, read_json, write_json
 from sceneloc.scenes.sevenscenes import is_scene_folder, load_scene
-
-MAP_FORMAT = "sceneloc-map"
-MAP_VERSION = 1
-PIXEL_CONVENTION = "COLMAP: the centre of the top-left pixel is (0.5, 0.5)"
 
 
 @dataclass
@@ -46,39 +41,6 @@ class MapResult:
     undistorted_dir: Path | None = None
     alignment: dict | None = None
     timings_s: dict = field(default_factory=dict)
-
-
-@dataclass
-class MapImage:
-    """One input image as the trainer sees it (``path`` is the undistorted copy where one was written)."""
-
-    name: str
-    path: Path
-    registered: bool
-    K: np.ndarray
-    width: int
-    height: int
-    cam_from_world: np.ndarray | None
-    keypoints_xy: np.ndarray  # (n, 2) COLMAP pixel convention, observing ``point_ids``
-    point_ids: np.ndarray  # (n,)
-
-
-@dataclass
-class MapData:
-    """map.json in arrays: images, and the points table with tracks (image index, observation index)."""
-
-    root: Path
-    images: list[MapImage]
-    point_ids: np.ndarray  # (P,)
-    xyz: np.ndarray  # (P, 3) metres in the map's world frame
-    point_errors: np.ndarray  # (P,) mean reprojection error in px
-    tracks: list[np.ndarray]  # P arrays (k, 2): [image index, observation index in that image]
-    stats: dict
-    meta: dict
-
-    def point_index(self) -> dict[int, int]:
-        """point id -> row of ``xyz``."""
-        return {int(p): i for i, p in enumerate(self.point_ids)}
 
 
 # --- API -----------------------------------------------------------------------------------------
@@ -150,7 +112,7 @@ def _map_images(images, out, camera_model, focal, intrinsics, single_camera, mat
     # Stage 1: features, into a fresh database renamed into place when complete.
     out.mkdir(parents=True, exist_ok=True)
     db_path, stages_path = out / "database.db", out / "database.db.stages.json"
-    stages = _read_json(stages_path) or {}
+    stages = read_json(stages_path) or {}
     feature_key = _fingerprint({"names": image_list.names, "sizes": image_list.sizes, "root": str(image_list.root.resolve()),
                                 "model": camera_model, "params": params, "single": single_camera,
                                 "max_size": max_image_size, "max_features": max_features,
@@ -167,7 +129,7 @@ def _map_images(images, out, camera_model, focal, intrinsics, single_camera, mat
                         first_octave)
         os.replace(tmp_db, db_path)
         stages = {"features": feature_key, "matches": []}
-        _write_json(stages_path, stages)
+        write_json(stages_path, stages)
     counts = sfm.database_counts(db_path)
     if counts["images"] != n:
         raise InputError(f"{image_list.root}: COLMAP read {counts['images']} of {n} images (unsupported files?)")
@@ -185,7 +147,7 @@ def _map_images(images, out, camera_model, focal, intrinsics, single_camera, mat
         with _timed(timings, "match"):
             ran, _ = sfm.match(db_path, chosen, n, out / "vocab_tree.bin", known, pose_neighbours)
         stages["matches"] = sorted(set(stages.get("matches", [])) | {stage_key(chosen), stage_key(ran)})
-        _write_json(stages_path, stages)
+        write_json(stages_path, stages)
     counts = sfm.database_counts(db_path)
     status(f"      matches: {counts['verified_pairs']} verified image pairs")
 
@@ -237,7 +199,7 @@ def _map_images(images, out, camera_model, focal, intrinsics, single_camera, mat
                                     "fixed_intrinsics": fixed, "align_to": str(align_to) if align_to else None,
                                     "poses_from": str(poses_from) if poses_from else None,
                                     "source": "7scenes-train" if scene is not None else "folder"})
-        _write_json(out / "map.json", doc)
+        write_json(out / "map.json", doc)
     finally:
         shutil.rmtree(work, ignore_errors=True)
     st = doc["stats"]
@@ -251,109 +213,7 @@ def _map_images(images, out, camera_model, focal, intrinsics, single_camera, mat
                      alignment=alignment, timings_s=timings)
 
 
-def load_map(out: str | Path) -> MapData:
-    """Read ``OUT/map.json`` (or the file itself) into arrays for the trainer."""
-    path = Path(out)
-    path = path / "map.json" if path.is_dir() else path
-    doc = _read_json(path)
-    if doc is None:
-        raise InputError(f"{path}: no map.json (run 'sceneloc map' first, or it was interrupted)")
-    if doc.get("format") != MAP_FORMAT or doc.get("version") != MAP_VERSION:
-        raise InputError(f"{path}: not a sceneloc map of version {MAP_VERSION}")
-    images = []
-    for im in doc["images"]:
-        c = im["camera"]
-        obs = im.get("observations") or {"xy": [], "point_id": []}
-        images.append(MapImage(
-            name=im["name"], path=Path(im["path"]), registered=im["registered"],
-            K=np.array([[c["fx"], 0, c["cx"]], [0, c["fy"], c["cy"]], [0, 0, 1]], float),
-            width=c["width"], height=c["height"],
-            cam_from_world=np.array(im["cam_from_world"], float) if im["cam_from_world"] is not None else None,
-            keypoints_xy=np.array(obs["xy"], float).reshape(-1, 2), point_ids=np.array(obs["point_id"], np.int64)))
-    pts = doc["points"]
-    return MapData(root=path.parent, images=images, point_ids=np.array(pts["point_id"], np.int64),
-                   xyz=np.array(pts["xyz"], float).reshape(-1, 3), point_errors=np.array(pts["error"], float),
-                   tracks=[np.array(t, np.int64).reshape(-1, 2) for t in pts["track"]], stats=doc["stats"],
-                   meta={k: doc[k] for k in ("options", "bounds", "alignment", "pixel_convention", "undistorted")})
-
-
-def describe_map(path: str | Path) -> dict:
-    """A short summary of a map folder (what ``sceneloc info`` prints)."""
-    doc = _read_json(Path(path) / "map.json")
-    if doc is None:
-        raise InputError(f"{path}: map.json is unreadable")
-    info = {"map": str(path), "images_root": doc["images_root"], **doc["stats"],
-            "mapper": doc["options"]["mapper"], "camera_model": doc["options"]["camera_model"],
-            "undistorted": doc["undistorted"], "bounds_min_m": doc["bounds"]["points_p1"],
-            "bounds_max_m": doc["bounds"]["points_p99"]}
-    if doc.get("alignment"):
-        a = doc["alignment"]
-        info["alignment"] = {"reference": a["reference"], "median_center_error_cm": round(100 * a["center_error_m"]["median"], 3),
-                             "median_rotation_error_deg": round(a["rotation_error_deg"]["median"], 4)}
-    return info
-
-
 # --- map.json ------------------------------------------------------------------------------------
-
-def map_document(rec, train_rec, image_list, undist_dir: Path | None, db_path: Path, alignment: dict | None,
-                 timings: dict, log: list[str], options: dict) -> dict:
-    """The content of map.json. ``rec`` is the SfM model, ``train_rec`` the one the trainer uses (undistorted
-    where distortion was estimated; same image and point ids)."""
-    by_name = {im.name: im for im in train_rec.images.values()}
-    images, where = [], {}
-    for name in image_list.names:
-        im = by_name.get(name)
-        registered = im is not None and im.has_pose
-        cam = train_rec.cameras[im.camera_id] if registered else _camera_of(rec, db_path, name)
-        K = cam.calibration_matrix()
-        entry = {"name": name, "path": str((undist_dir / "images" / name if registered and undist_dir else
-                                             image_list.root / name).resolve()),
-                 "source_path": str((image_list.root / name).resolve()), "registered": registered,
-                 "camera": {"model": cam.model_name, "width": cam.width, "height": cam.height, "fx": K[0, 0],
-                            "fy": K[1, 1], "cx": K[0, 2], "cy": K[1, 2], "params": np.asarray(cam.params).tolist()},
-                 "cam_from_world": None, "quat_wxyz": None, "t": None, "observations": None}
-        if registered:
-            T = from_rigid3d(im.cam_from_world())
-            idx = [i for i, p in enumerate(im.points2D) if p.has_point3D()]
-            for j, i in enumerate(idx):
-                where[(im.image_id, i)] = (len(images), j)
-            entry.update(cam_from_world=T.round(10).tolist(), quat_wxyz=quat_wxyz_from_matrix(T[:3, :3]).round(10).tolist(),
-                         t=T[:3, 3].round(10).tolist(),
-                         observations={"xy": np.array([im.points2D[i].xy for i in idx]).reshape(-1, 2).round(4).tolist(),
-                                       "point_id": [int(im.points2D[i].point3D_id) for i in idx], "keypoint_idx": idx})
-        images.append(entry)
-    ids = sorted(train_rec.points3D)
-    xyz = np.array([train_rec.points3D[i].xyz for i in ids]).reshape(-1, 3)
-    tracks = [[list(where[(e.image_id, e.point2D_idx)]) for e in train_rec.points3D[i].track.elements] for i in ids]
-    centers = np.array([camera_center(np.array(e["cam_from_world"])) for e in images if e["registered"]])
-    registered = int(sum(e["registered"] for e in images))
-    stats = {"registered": registered, "total": len(images), "points": len(ids),
-             "observations": int(sum(len(t) for t in tracks)),
-             "mean_track_length": float(rec.compute_mean_track_length()) if ids else 0.0,
-             "mean_reprojection_error_px": float(rec.compute_mean_reprojection_error()) if ids else 0.0,
-             "mean_observations_per_image": float(sum(len(t) for t in tracks) / max(1, registered))}
-    bounds = {"points_min": xyz.min(0).tolist(), "points_max": xyz.max(0).tolist(),
-              "points_p1": np.percentile(xyz, 1, axis=0).tolist(), "points_p99": np.percentile(xyz, 99, axis=0).tolist(),
-              "cameras_min": centers.min(0).tolist(), "cameras_max": centers.max(0).tolist()}
-    return {"format": MAP_FORMAT, "version": MAP_VERSION, "pixel_convention": PIXEL_CONVENTION,
-            "units": "metres (scene frame with --poses-from/--align-to; arbitrary SfM scale otherwise)",
-            "images_root": str(image_list.root.resolve()), "sfm": "sfm", "database": "database.db",
-            "undistorted": undist_dir is not None, "options": options, "stats": stats, "bounds": bounds,
-            "alignment": alignment, "mapping_log": log, "timings_s": timings, "images": images,
-            "points": {"point_id": [int(i) for i in ids], "xyz": xyz.round(7).tolist(),
-                       "error": [round(float(train_rec.points3D[i].error), 4) for i in ids], "track": tracks}}
-
-
-def _camera_of(rec, db_path: Path, name: str):
-    """The camera of an unregistered image: from the model if it kept the image, else from the database."""
-    im = rec.find_image_with_name(name)
-    if im is not None and im.camera_id in rec.cameras:
-        return rec.cameras[im.camera_id]
-    db = pycolmap.Database.open(db_path)
-    try:
-        return db.read_camera(db.read_image_with_name(name).camera_id)
-    finally:
-        db.close()
 
 
 # --- files ---------------------------------------------------------------------------------------
@@ -371,19 +231,3 @@ def _timed(timings: dict, key: str):
 
 def _fingerprint(obj) -> str:
     return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:16]
-
-
-def _read_json(path: Path):
-    try:
-        return json.loads(Path(path).read_text())
-    except (OSError, ValueError):
-        return None
-
-
-def _write_json(path: Path, obj) -> None:
-    write_text_atomic(path, json.dumps(obj, separators=(",", ":")))
-
-
-# --- CLI -----------------------------------------------------------------------------------------
-
-

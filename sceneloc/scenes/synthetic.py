@@ -346,7 +346,7 @@ def add_nuisance(rng: np.random.Generator, rgb: np.ndarray, gain: float) -> np.n
 
 # --- writing a scene -------------------------------------------------------------------------------
 
-def _write_frame(folder: Path, idx: int, rgb: np.ndarray, depth: np.ndarray, world_from_cam: np.ndarray) -> None:
+def write_frame(folder: Path, idx: int, rgb: np.ndarray, depth: np.ndarray, world_from_cam: np.ndarray) -> None:
     stem = folder / f"frame-{idx:06d}"
     cv2.imwrite(f"{stem}.color.png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
     depth_mm = np.where(depth > 0, np.clip(np.round(depth * 1000), 1, 65534), 0).astype(np.uint16)
@@ -441,7 +441,7 @@ def synth_scene(out: str | Path, frames: int = 300, train_seqs: int = 2, test_se
         for s, i, rgb, depth in _rendered(room, seed, room_size, K, width, height, seq_poses, min(workers, frames * seqs)):
             if nuisance and s >= train_seqs:  # in frame order, so the noise is the same whatever the workers
                 rgb = add_nuisance(rngs[s], rgb, gains[s][i])
-            _write_frame(tmp / f"seq-{s + 1:02d}", i, rgb, depth, seq_poses[s][i])
+            write_frame(tmp / f"seq-{s + 1:02d}", i, rgb, depth, seq_poses[s][i])
             bar.update()
         bar.close()
         for fname, ids in (("TrainSplit.txt", range(train_seqs)), ("TestSplit.txt", range(train_seqs, seqs))):

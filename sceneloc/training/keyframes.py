@@ -18,7 +18,7 @@ import torch
 from tqdm import tqdm
 
 from sceneloc.geometry import invert_rigid, to_rigid3d
-from sceneloc.mapping.build import load_map
+from sceneloc.mapping.map_folder import load_map
 from sceneloc.network.keyframes import (
     MAX_KEYFRAMES,
     ORB_LEVELS,

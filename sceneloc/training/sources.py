@@ -11,7 +11,7 @@ from tqdm import tqdm
 
 from sceneloc.errors import InputError
 from sceneloc.geometry import scale_intrinsics
-from sceneloc.mapping.build import load_map
+from sceneloc.mapping.map_folder import load_map
 from sceneloc.scenes.sevenscenes import is_scene_folder, load_scene, read_color
 from sceneloc.training.trainset import SPARSE_CELL, TrainingSet, gray, resize, training_size
 

@@ -1,10 +1,10 @@
-"""``sceneloc train``: fit a scene coordinate regressor to one scene.
+"""The train stage: fit a scene coordinate regressor to one scene (options: :mod:`sceneloc.training.config`).
 
 Two phases share the budget. End to end: every step mixes crops from many training views (the lesson of
 ACE: batches from one view barely move a per-scene network); each crop is a random scale/rotation/brightness
 warp of a training image, and every output cell keeps the source pixel it stands for, so the losses use the
 source camera and pose unchanged. Head only: the encoder is frozen and the head trains on a shuffled buffer of
-its features from all views (``sceneloc/buffer.py``), which is several times more steps per CPU-minute.
+its features from all views (:mod:`sceneloc.training.buffer`), which is several times more steps per CPU-minute.
 With the pretrained encoder (``finetune``), an optional first head-only phase on the pretrained features
 (``head_warmup``) gives the end-to-end phase a head that already points the right way (linear probe, then
 fine-tune).
@@ -25,11 +25,11 @@ from sceneloc.errors import InputError
 from sceneloc.files import atomic_path
 from sceneloc.network import int8
 from sceneloc.network.encoders import ENCODERS, FROM_PRETRAINED, FROZEN, fit_batchnorm, pretrained_encoder
-from sceneloc.network.keyframes import MAX_KEYFRAMES
 from sceneloc.network.model import OUTPUT_STRIDE, SceneCoordNet, arch_kwargs, encoder_arch, fuse_conv_bn, normalise_gray
 from sceneloc.network.model_file import save_model
 from sceneloc.runtime import autocast, cpu_has_fast_bf16, pick_device
 from sceneloc.training.buffer import build_buffer, head_flat
+from sceneloc.training.config import TrainConfig
 from sceneloc.training.keyframes import build_keyframes
 from sceneloc.training.losses import (
     angle_error_px,
@@ -48,52 +48,6 @@ ARCH = {"name": "sceneloc-fcn", "version": 1, "encoder": "scratch", "encoder_wid
 
 
 @dataclass
-class TrainConfig:
-    minutes: float | None = 10.0
-    iterations: int | None = None
-    supervision: str = "auto"  # auto | depth | sfm | none
-    batch: int = 8  # crops per step, each from another view
-    crop: int = 128  # crop side in pixels at training resolution
-    scale: float | None = None  # training resolution relative to the images; None: ~320 px wide on a CPU, 640 on CUDA
-    lr: float = 2e-3
-    tau_end_px: float = 2.0  # final soft-clamp threshold, pixels at 640 width
-    # 3D-target weight: 1 until `coord_handover` of each phase, then linearly down to `coord_weight_end`. Handing
-    # over early and fully to the angle loss measured 84% within 5cm/5deg against 74% for (0.5, 0.2) (README)
-    coord_handover: float = 0.2
-    coord_weight_end: float = 0.0
-    prior_depth_m: float | None = None  # poses-only warm start: a point this far along each ray
-    encoder: str = "finetune"  # finetune | pretrained | scratch | random (sceneloc/network/encoders.py)
-    encoder_file: str | None = None  # another pretrained encoder file (to evaluate one); None: the shipped one
-    head_fraction: float = 0.5  # share of the budget for head-only training (scratch; frozen encoders: all of it)
-    # finetune: share for the head alone on the pretrained features first (linear probe, then fine-tune). At 5
-    # minutes on the default room 0.1 measured 92.7% and 94.7% (seeds 0, 1) within 5cm/5deg, 0.2 90.7%, 0 88.7%.
-    # Not with --supervision none: there the warm-up head only learns the constant-depth prior, and at 10 minutes
-    # poses only measured 76.7% with it, 83.3% without
-    head_warmup: float = 0.1
-    # buffer cells per head step, drawn from all views. The head phase is compute-bound on a CPU, and more, smaller
-    # steps learn more in its time: 5 minutes of it after the same warm-up and end-to-end phases (the default room,
-    # 300 test frames, 2 threads, no AMX) gave 83.0% within 5cm/5deg with 4096 cells (3360 steps), 86.3% with 2048,
-    # 90.3% with 1024, 92.3% with 512 (18787 steps; median 1.44 cm) and 95.0% with 256 (median 1.79 cm)
-    head_batch: int = 512
-    head_hidden: int = 256  # width of the head's 1x1 convolutions
-    head_lr: float = 3e-3
-    # copies of every view in the buffer (the first unaugmented); None: 2 on CUDA or a CPU with native bf16, else 1.
-    # Without native bf16 (5 min, one thread, default room) one pass measured 15.3% and 13.3% (seeds 0, 1) within
-    # 5cm/5deg against 6.7% for two: the second pass costs head steps the short budget needs
-    buffer_passes: int | None = None
-    # at most this share of a head phase's time budget goes to building its buffer (views in random order):
-    # without fast bf16 a full buffer costs ~100 s on one CPU thread, more than a short warm-up's budget
-    buffer_max_share: float = 0.5
-    # training views kept as keyframes for precise queries (sceneloc/keyframes.py): ORB features lifted with
-    # their depth maps, or triangulated from the training poses without depth supervision; 0: none
-    keyframes: int = MAX_KEYFRAMES
-    tilt_deg: float = 0.0  # perspective augmentation (end to end and the buffer's augmented passes), degrees
-    checkpoint_minutes: float = 2.0
-    threads: int | None = None  # torch CPU threads (default: torch's; 1 is far faster on a busy machine)
-    seed: int = 0
-
-
-@dataclass
 class TrainResult:
     model_path: Path
     iterations: int
@@ -107,7 +61,7 @@ class TrainResult:
 
 # --- batches ---------------------------------------------------------------------------------------
 
-def _crop_affine(rng, W, H, crop, scale_range=(2 / 3, 3 / 2), max_rot_deg=15.0) -> np.ndarray:
+def crop_affine(rng, W, H, crop, scale_range=(2 / 3, 3 / 2), max_rot_deg=15.0) -> np.ndarray:
     """2x3 A mapping crop pixels to source pixels (COLMAP convention both sides)."""
     s = math.exp(rng.uniform(math.log(scale_range[0]), math.log(scale_range[1])))  # zoom of the crop
     a = math.radians(rng.uniform(-max_rot_deg, max_rot_deg))
@@ -133,7 +87,7 @@ def make_batch(ts: TrainingSet, rng: np.random.Generator, batch: int, crop: int,
              + OUTPUT_STRIDE / 2).astype(np.float64)
     uv_src = np.empty((batch, g * g, 2))
     for b, i in enumerate(idx):
-        A = _crop_affine(rng, W, H, crop) if augment else np.array([[1.0, 0, rng.uniform(0, max(0, W - crop))],
+        A = crop_affine(rng, W, H, crop) if augment else np.array([[1.0, 0, rng.uniform(0, max(0, W - crop))],
                                                                       [0, 1.0, rng.uniform(0, max(0, H - crop))]])
         if augment:
             A = with_tilt(A, rng, ts.Ks[i], tilt_deg)
@@ -160,7 +114,7 @@ def _scene_normalisation(ts: TrainingSet) -> tuple[np.ndarray, float]:
     return c, float(np.linalg.norm(pts - c, axis=1).mean())
 
 
-def _atomic_torch_save(obj, path: Path) -> None:
+def atomic_torch_save(obj, path: Path) -> None:
     with atomic_path(path) as tmp:
         torch.save(obj, tmp)
 
@@ -328,7 +282,7 @@ def _train(scene, model_path, minutes, iterations, supervision, device, resume, 
             saved = None
         budget_s = cfg.minutes * 60 * shares[phase] if cfg.minutes is not None else None
         its = max(1, round(cfg.iterations * shares[phase])) if cfg.iterations is not None else None
-        _run_phase(kinds[phase], phase, net, ctx, state, budget_s, its, ckpt, saved, recent, progress)
+        run_phase(kinds[phase], phase, net, ctx, state, budget_s, its, ckpt, saved, recent, progress)
     meta = {"arch": arch, "sceneloc_version": __version__, "scene": str(Path(scene).resolve()),
             "train_size": [W, H], "K": ts.reference_K().tolist(), "center": center.tolist(), "scale": scale,
             "supervision": ts.supervision,
@@ -355,7 +309,7 @@ def _train(scene, model_path, minutes, iterations, supervision, device, resume, 
                        bytes=nbytes, supervision=ts.supervision, phase_steps=list(state["phase_steps"]))
 
 
-def _run_phase(kind: str, phase: int, net: SceneCoordNet, ctx: dict, state: dict, budget_s, its, ckpt: Path, saved,
+def run_phase(kind: str, phase: int, net: SceneCoordNet, ctx: dict, state: dict, budget_s, its, ckpt: Path, saved,
                recent: dict, progress: bool) -> None:
     """One phase: ``kind`` "e2e" = end to end on crops, "head" = head only on the feature buffer."""
     cfg, ts, dev, px = ctx["cfg"], ctx["ts"], ctx["dev"], ctx["px"]
@@ -394,7 +348,7 @@ def _run_phase(kind: str, phase: int, net: SceneCoordNet, ctx: dict, state: dict
         return min(1.0, max(fr))
 
     def save_ckpt():
-        _atomic_torch_save({"net": net.state_dict(), "opt": opt.state_dict(), "state": state}, ckpt)
+        atomic_torch_save({"net": net.state_dict(), "opt": opt.state_dict(), "state": state}, ckpt)
 
     desc = "train: end to end" if kind == "e2e" else ("train: head warm-up" if phase == 0 else "train: head on buffer")
     bar = tqdm(total=1000, desc=desc, disable=not progress, dynamic_ncols=True,

@@ -57,7 +57,8 @@ def test_synthetic_sfm_registers_all_and_aligns(lap_scene, tmp_path):
     import pycolmap
 
     from sceneloc.geometry import pose_error
-    from sceneloc.mapping.build import describe_map, load_map, map_images
+    from sceneloc.mapping.build import map_images
+    from sceneloc.mapping.map_folder import describe_map, load_map
     from sceneloc.scenes.sevenscenes import load_scene
 
     out = tmp_path / "map"
@@ -96,7 +97,8 @@ def test_synthetic_sfm_registers_all_and_aligns(lap_scene, tmp_path):
 def test_poses_from_keeps_poses_and_triangulates_precisely(short_scene, tmp_path):
     import pycolmap
 
-    from sceneloc.mapping.build import load_map, map_images
+    from sceneloc.mapping.build import map_images
+    from sceneloc.mapping.map_folder import load_map
     from sceneloc.scenes.sevenscenes import load_scene
 
     out = tmp_path / "tri"
@@ -164,7 +166,8 @@ def test_poses_from_keeps_poses_and_triangulates_precisely(short_scene, tmp_path
 
 @pytest.mark.skipif(not LUND.is_dir(), reason="../shared/data/lund is absent")
 def test_real_photos_register(tmp_path):
-    from sceneloc.mapping.build import load_map, map_images
+    from sceneloc.mapping.build import map_images
+    from sceneloc.mapping.map_folder import load_map
 
     r = map_images(LUND, tmp_path / "lund", max_image_size=800, progress=False)
     assert r.total == 29 and r.registered >= 28

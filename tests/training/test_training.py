@@ -170,7 +170,7 @@ def test_augmented_crops_keep_their_source_pixels(tiny_scene, monkeypatch, tilt_
     from sceneloc.training.sources import load_training_set
 
     ts = load_training_set(tiny_scene, progress=False)
-    monkeypatch.setattr(training, "_crop_affine", lambda rng, W, H, crop: _forced_affine(W, H, crop))
+    monkeypatch.setattr(training, "crop_affine", lambda rng, W, H, crop: _forced_affine(W, H, crop))
     imgs, frame, uv, target, depth, inside = training.make_batch(ts, np.random.default_rng(1), 2, 64, augment=False)
     imgs_aug, frame_a, uv_a, *_ = training.make_batch(ts, np.random.default_rng(1), 2, 64, augment=True,
                                                       tilt_deg=tilt_deg)

@@ -1,0 +1,66 @@
+"""Training options: one home. Each field of :class:`TrainConfig` is a ``sceneloc train`` flag (``head_batch`` is
+``--head-batch``) and a keyword of :func:`sceneloc.training.trainer.train`; the help text is in the field.
+
+Each default is a decision; the figures behind it are in docs/method.md and the studies it links to.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from sceneloc.network.encoders import ENCODERS
+from sceneloc.network.keyframes import MAX_KEYFRAMES
+
+
+def option(default, help: str, type=None, choices=None):
+    """A config field with its command-line help (``type``: the flag's type where the default is None)."""
+    return field(default=default, metadata={"help": help, "type": type, "choices": choices})
+
+
+@dataclass
+class TrainConfig:
+    minutes: float | None = option(10.0, "time budget in minutes (10 unless --iterations is given)", float)
+    iterations: int | None = option(None, "iteration budget (with --minutes: whichever ends first)", int)
+    supervision: str = option("auto", "3D targets: depth maps, SfM points, or none (poses only); auto picks what "
+                              "the scene has", choices=("auto", "depth", "sfm", "none"))
+    batch: int = option(8, "crops per end-to-end step, each from another training view")
+    crop: int = option(128, "crop side in pixels at training resolution (a multiple of 8)")
+    scale: float | None = option(None, "training resolution relative to the images (default: about 320 px wide on a "
+                                 "CPU, 640 on CUDA)", float)
+    lr: float = option(2e-3, "learning rate of the end-to-end phase")
+    tau_end_px: float = option(2.0, "final soft-clamp threshold of the angle loss, pixels at 640 width")
+    # the 3D targets' weight: 1 until coord_handover of each phase, then linearly down to coord_weight_end; handing
+    # over early and fully to the angle loss measured best (docs/method.md, "Training options")
+    coord_handover: float = option(0.2, "share of each phase after which the 3D-target weight starts to fall")
+    coord_weight_end: float = option(0.0, "3D-target weight at the end of each phase")
+    prior_depth_m: float | None = option(None, "poses-only warm start: a point this far along each ray (default: "
+                                         "from the scene's size)", float)
+    encoder: str = option("finetune", "pretrained: the shipped encoder, frozen, head-only training; finetune: start "
+                          "from it, then train end to end and head only like scratch; scratch: learn the encoder "
+                          "for this scene end to end first; random: a frozen random encoder (a baseline)",
+                          choices=ENCODERS)
+    encoder_file: str | None = option(None, "another pretrained encoder file (to evaluate one being pretrained); "
+                                      "default: the one shipped in the package", str)
+    head_fraction: float = option(0.5, "with --encoder scratch: share of the budget for training the head alone on "
+                                  "a buffer of frozen encoder features (frozen encoders: all of it)")
+    # linear probe, then fine-tune; not with --supervision none, where the warm-up head only learns the
+    # constant-depth prior (docs/method.md, "Training options")
+    head_warmup: float = option(0.1, "with --encoder finetune and depth or SfM targets: share of the budget for "
+                                "training the head alone on the pretrained features before training end to end")
+    # the head phase is compute-bound on a CPU: more, smaller steps learn more in its time (docs/method.md,
+    # "Training options")
+    head_batch: int = option(512, "buffer cells per head step, drawn from all views")
+    head_hidden: int = option(256, "width of the head's 1x1 convolutions")
+    head_lr: float = option(3e-3, "learning rate of the head phases")
+    # without native bf16 the second pass costs head steps a short budget needs (docs/method.md, "Training options")
+    buffer_passes: int | None = option(None, "copies of every view in the feature buffer, the first unaugmented "
+                                       "(default: 2 on CUDA or a CPU with native bf16, else 1)", int)
+    # without fast bf16 a full buffer costs ~100 s on one CPU thread, more than a short warm-up's budget
+    buffer_max_share: float = option(0.5, "at most this share of a head phase's time goes to building its buffer")
+    keyframes: int = option(MAX_KEYFRAMES, "training views kept as keyframes for precise queries (ORB features "
+                            "lifted with the depth maps, or triangulated from the training poses); 0: none")
+    tilt_deg: float = option(0.0, "perspective augmentation in degrees (end to end and the buffer's augmented "
+                             "passes)")
+    checkpoint_minutes: float = option(2.0, "minutes between checkpoints (MODEL.ckpt, for --resume)")
+    threads: int | None = option(None, "torch CPU threads (default: all cores; on a machine busy with other work 1 "
+                                 "is much faster)", int)
+    seed: int = option(0, "random seed")
