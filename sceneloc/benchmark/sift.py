@@ -51,7 +51,7 @@ class SiftResult:
 
 
 def extraction_options(max_features: int = 8192, first_octave: int = -1) -> pycolmap.FeatureExtractionOptions:
-    """The SIFT options of the query extractor: the map's (pycolmap defaults, as sceneloc.mapping uses them).
+    """The SIFT options of the query extractor: the map's (pycolmap defaults, as sceneloc.mapping.build uses them).
 
     ``first_octave`` -1 (COLMAP's default) starts from a 2x upsampled image; 0 from the image itself, about 3x
     faster. Query and map must agree: a query at 0 against a map at -1 kept a third of the query's features,
@@ -59,7 +59,7 @@ def extraction_options(max_features: int = 8192, first_octave: int = -1) -> pyco
     takes the octave from the map's map.json.
     """
     opts = pycolmap.FeatureExtractionOptions()
-    opts.max_image_size = 1600  # as sceneloc.mapping extracts the map's features
+    opts.max_image_size = 1600  # as sceneloc.mapping.build extracts the map's features
     opts.sift.max_num_features = int(max_features)
     opts.sift.first_octave = int(first_octave)
     opts.num_threads = min(cpu_threads(), 4)
@@ -239,7 +239,7 @@ class SiftBaseline:
 
     def localize(self, image: np.ndarray, K: np.ndarray) -> SiftResult:
         """Pose of one RGB (or grayscale) uint8 image with intrinsics K (pixel centres at +0.5, as COLMAP)."""
-        # as for sceneloc's queries (sceneloc/blas.py): 106 against 118 ms a query, 60 frames alternating
+        # as for sceneloc's queries (sceneloc/runtime.py): 106 against 118 ms a query, 60 frames alternating
         with one_blas_thread():
             return self._localize(image, K)
 

@@ -4,7 +4,7 @@ The regressor predicts one point per 8x8-pixel cell, about a centimetre off, and
 a centimetre or two. A training view with a depth map pins points far more precisely. So training keeps
 up to ``MAX_KEYFRAMES`` evenly spaced training views as keyframes: their ORB features (OpenCV), lifted to
 world points with the view's depth (or, without depth, triangulated from the training poses:
-:mod:`sceneloc.keyframes_build`), and a global descriptor (GeM of the final encoder's features). A query
+:mod:`sceneloc.training.keyframes`), and a global descriptor (GeM of the final encoder's features). A query
 matches its own ORB features to the keyframes nearest its network pose (or, when the network found no pose,
 to those most like it by descriptor) and solves PnP again on those matches (:func:`refine_pose`).
 """

@@ -121,9 +121,9 @@ class Localizer:
 
     ``threshold_px`` is the RANSAC inlier threshold at 640-pixel image width (scaled to each image).
     ``precision`` "auto" runs the encoder in int8 on a CPU when the model file has its calibration
-    (:mod:`sceneloc.int8`), else in fp32; "int8" requires it; "fp32" never uses it. The chosen one is
+    (:mod:`sceneloc.network.int8`), else in fp32; "int8" requires it; "fp32" never uses it. The chosen one is
     ``self.precision``. ``refine`` "auto" refines each pose with ORB matches against the model's keyframes
-    (:mod:`sceneloc.keyframes`) where it has them; "keyframes" requires them; "none" keeps the network's pose.
+    (:mod:`sceneloc.localization.keyframes`) where it has them; "keyframes" requires them; "none" keeps the network's pose.
     The chosen one is ``self.refine``.
     """
 

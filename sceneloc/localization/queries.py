@@ -1,7 +1,7 @@
 """Where a query image's camera comes from, and which files are queries.
 
 Intrinsics for a photo: the command line, else its 7-Scenes scene, else EXIF, else the model's training
-camera (``sceneloc.localize.Localizer.intrinsics`` picks among them). Queries: image files, folders and
+camera (``sceneloc.localization.localizer.Localizer.intrinsics`` picks among them). Queries: image files, folders and
 7-Scenes scenes expanded to a list of images, each with its scene's camera where it has one.
 """
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """The pycolmap stages behind ``sceneloc map``: image listing, SIFT, matching, mapping, alignment.
 
-Kept apart from ``sceneloc.mapping`` (API, map.json, CLI) so that each file stays small. Everything here
+Kept apart from ``sceneloc.mapping.build`` (API, map.json, CLI) so that each file stays small. Everything here
 works on COLMAP objects; conversions to sceneloc's 4x4 matrices go through ``sceneloc.geometry``.
 """
 from __future__ import annotations

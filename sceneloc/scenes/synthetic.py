@@ -449,7 +449,7 @@ def synth_scene(out: str | Path, frames: int = 300, train_seqs: int = 2, test_se
                 (tmp / fname).write_text("".join(f"sequence{s + 1}\n" for s in ids))
         write_matrix(tmp / "intrinsics.txt", K)
         write_matrix(tmp / "depth_intrinsics.txt", K)
-        meta = {"generator": "sceneloc.synth", "version": GENERATOR_VERSION, "seed": seed, "frames_per_sequence": frames,
+        meta = {"generator": "sceneloc.scenes.synthetic", "version": GENERATOR_VERSION, "seed": seed, "frames_per_sequence": frames,
                 "train_sequences": train_seqs, "test_sequences": test_seqs, "width": width, "height": height,
                 "nuisance": nuisance, "room_extent_m": room.extent.round(4).tolist()}
         (tmp / "synth.json").write_text(json.dumps(meta, indent=2) + "\n")

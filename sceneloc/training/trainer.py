@@ -294,7 +294,7 @@ def _train(scene, model_path, minutes, iterations, supervision, device, resume, 
                          "phase_steps": list(state["phase_steps"]),
                          "frames": len(ts.images), "final_loss": float(np.mean(recent["loss"])),
                          "inlier_fraction_10px": float(np.mean(recent["inl"])), "device": str(dev), "seed": cfg.seed}}
-    if state.get("int8"):  # activation ranges for int8 queries on a CPU (sceneloc/int8.py)
+    if state.get("int8"):  # activation ranges for int8 queries on a CPU (sceneloc/network/int8.py)
         meta["int8"] = state["int8"]
     if "keyframes" not in ctx:  # no head phase ran last (head_fraction 0)
         _add_keyframes(ctx, net, progress)
@@ -417,7 +417,7 @@ def _add_keyframes(ctx: dict, net: SceneCoordNet, progress: bool) -> None:
 
 
 def _int8_record(encoder: torch.nn.Module, ts: TrainingSet) -> dict | None:
-    """Activation ranges for int8 queries (:mod:`sceneloc.int8`) from evenly spaced training views."""
+    """Activation ranges for int8 queries (:mod:`sceneloc.network.int8`) from evenly spaced training views."""
     if not int8.available():
         return None
     idx = np.linspace(0, len(ts.images) - 1, min(int8.CALIBRATION_VIEWS, len(ts.images))).round().astype(int)

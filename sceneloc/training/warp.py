@@ -1,7 +1,7 @@
 """Image warps for augmentation that keep track of where every output pixel came from.
 
 Both the end-to-end crops (``sceneloc.training.make_batch``) and the feature buffer's augmented passes
-(``sceneloc.buffer``) resample an image through a map from output pixels to source pixels; each output cell
+(``sceneloc.training.buffer``) resample an image through a map from output pixels to source pixels; each output cell
 then keeps the source pixel it stands for, so the losses use the source camera and targets unchanged.
 """
 from __future__ import annotations

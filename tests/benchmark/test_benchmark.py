@@ -111,7 +111,7 @@ def read_pose_lines(path: Path) -> dict[str, np.ndarray]:
 
 
 def recompute(scene_root: Path, test_names: list[str], est: dict[str, np.ndarray]) -> dict:
-    """Accuracies and medians in a few lines, without sceneloc.metrics."""
+    """Accuracies and medians in a few lines, without sceneloc.benchmark.metrics."""
     t_err, r_err = [], []
     for name in test_names:
         world_from_cam = np.loadtxt(scene_root / name.replace(".color.png", ".pose.txt"))
@@ -135,7 +135,7 @@ def recompute(scene_root: Path, test_names: list[str], est: dict[str, np.ndarray
 
 
 def test_pose_line_round_trip(tmp_path):
-    from sceneloc.benchmark.run import format_pose_line
+    from sceneloc.benchmark.report import format_pose_line
 
     T = invert_rigid(look_at(np.array([1.0, 2.0, 1.5]), np.array([0.0, 0.0, 1.0]), roll=0.2))
     line = format_pose_line("seq-03/frame-000012.color.png", T)
@@ -176,7 +176,7 @@ def test_nearest_two_matches_opencv_brute_force():
 
 
 def test_sift_baseline_localizes_synthetic_frames(sift_scene, tmp_path):
-    pytest.importorskip("sceneloc.mapping", reason="the map stage (map_images) has not landed")
+    pytest.importorskip("sceneloc.mapping.build", reason="the map stage (map_images) has not landed")
     from sceneloc.benchmark.sift import SiftBaseline, map_bytes
     from sceneloc.scenes.sevenscenes import load_scene
 
@@ -280,7 +280,7 @@ def test_bad_input_is_one_line_exit_2(tmp_path, tiny_scene, args, needle):
 
 def test_benchmark_with_sfm_poses(sift_scene, tmp_path):
     """--poses sfm: the baseline is built from an SfM map (no ground-truth poses), sim3-aligned for scoring."""
-    pytest.importorskip("sceneloc.mapping", reason="the map stage (map_images) has not landed")
+    pytest.importorskip("sceneloc.mapping.build", reason="the map stage (map_images) has not landed")
     from sceneloc.benchmark.run import run_benchmark
 
     report = run_benchmark(sift_scene, tmp_path / "run", methods=("sift",), poses="sfm", sfm_mapper="global",

@@ -1,4 +1,4 @@
-"""Keyframe refinement (sceneloc/keyframes.py, keyframes_build.py): lifted and triangulated ORB points, poses from
+"""Keyframe refinement (sceneloc/localization/keyframes.py, keyframes_build.py): lifted and triangulated ORB points, poses from
 them, the model file, the CLI."""
 import subprocess
 import sys

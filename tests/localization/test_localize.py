@@ -26,7 +26,7 @@ def run_cli(*args):
 
 
 def _train_small_model(scene_root: Path, path: Path, iterations: int = 1200, seed: int = 0) -> Path:
-    """A small network fitted to the scene's depth (L1 on world points), independent of sceneloc.training,
+    """A small network fitted to the scene's depth (L1 on world points), independent of sceneloc.training.trainer,
     so that these tests check localization, not the trainer. About a minute on 2 busy cores."""
     torch.manual_seed(seed)
     scene = load_scene(scene_root)

@@ -79,7 +79,7 @@ def test_parallel_rendering_ends_its_workers_quietly(tmp_path):
     import subprocess
     import sys
 
-    code = (f"from sceneloc.synth import synth_scene; synth_scene({str(tmp_path / 's')!r}, frames=30, train_seqs=1, "
+    code = (f"from sceneloc.scenes.synthetic import synth_scene; synth_scene({str(tmp_path / 's')!r}, frames=30, train_seqs=1, "
             "test_seqs=1, width=32, height=24, progress=False, workers=2)")
     run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert run.returncode == 0, run.stderr[-2000:]
