@@ -10,13 +10,11 @@ to those most like it by descriptor) and solves PnP again on those matches (:fun
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-
 import cv2
 import numpy as np
 
 from sceneloc.geometry import project
-from sceneloc.localization.pnp import solve_pose
+from sceneloc.localization.pnp import PnPResult, solve_pose
 from sceneloc.network.keyframes import RATIO, Keyframes, detect
 
 PRIOR_KEYFRAMES = 3  # keyframes matched when the network gave a pose
@@ -36,20 +34,9 @@ RETRIEVAL_MIN_SHARE = 0.25
 PRIOR_CONFIDENT_SHARE = 0.5
 
 
-@dataclass
-class RefineResult:
-    ok: bool
-    reason: str = ""
-    cam_from_world: np.ndarray | None = None
-    inliers: int = 0
-    matches: int = 0
-    keyframes: list[int] = field(default_factory=list)
-    mode: str = ""  # "prior" (keyframes near the network's pose) or "retrieval" (by descriptor)
-
-    @property
-    def confident(self) -> bool:
-        """A pose near the prior that at least ``PRIOR_CONFIDENT_SHARE`` of its matches agree with."""
-        return self.ok and self.mode == "prior" and self.inliers >= PRIOR_CONFIDENT_SHARE * self.matches
+def confident(r: PnPResult) -> bool:
+    """A keyframe pose near the prior that at least ``PRIOR_CONFIDENT_SHARE`` of its matches agree with."""
+    return r.ok and r.mode == "prior" and r.num_inliers >= PRIOR_CONFIDENT_SHARE * r.num_points
 
 
 def _matches(kf: Keyframes, ids, uv_n2: np.ndarray, des: np.ndarray, K: np.ndarray | None = None,
@@ -101,7 +88,7 @@ def _solve(uv, xyz, K, width, iterations, min_inliers):
 
 def refine_pose(kf: Keyframes, gray_hw: np.ndarray, K: np.ndarray, prior_cam_from_world: np.ndarray | None = None,
                 gem_c: np.ndarray | None = None, detector=None, min_inliers: int = MIN_INLIERS,
-                corners: tuple[np.ndarray, np.ndarray] | None = None) -> RefineResult:
+                corners: tuple[np.ndarray, np.ndarray] | None = None) -> PnPResult:
     """A query's cam_from_world from ORB matches with keyframes, or ``ok=False`` with the reason.
 
     With ``prior_cam_from_world`` (the network's pose) the keyframes nearest it are matched and only matches
@@ -115,7 +102,7 @@ def refine_pose(kf: Keyframes, gray_hw: np.ndarray, K: np.ndarray, prior_cam_fro
     w = gray_hw.shape[1]
     uv, des = detect(gray_hw, detector) if corners is None else corners
     if len(uv) < min_inliers:
-        return RefineResult(False, f"keyframes: only {len(uv)} ORB corners in the query")
+        return PnPResult.failed(f"keyframes: only {len(uv)} ORB corners in the query")
     tried: set[int] = set()
     reason = "keyframes: no prior pose and no descriptor"
     weak = None  # a pose near the prior that too few of its matches agree with
@@ -125,8 +112,9 @@ def refine_pose(kf: Keyframes, gray_hw: np.ndarray, K: np.ndarray, prior_cam_fro
         quv, xyz = _matches(kf, ids, uv, des, K, prior_cam_from_world, GATE_PX * w / 640.0)
         r = _solve(quv, xyz, K, w, 200, min_inliers)
         if r.ok:
-            weak = RefineResult(True, "", r.cam_from_world, r.num_inliers, len(quv), sorted(tried), "prior")
-            if weak.confident:
+            r.keyframes, r.mode = sorted(tried), "prior"
+            weak = r
+            if confident(weak):
                 return weak
         else:
             reason = f"keyframes near the network's pose: {r.reason}"
@@ -135,7 +123,8 @@ def refine_pose(kf: Keyframes, gray_hw: np.ndarray, K: np.ndarray, prior_cam_fro
         ids = ids[:RETRIEVAL_KEYFRAMES]
         quv, xyz = _matches(kf, ids, uv, des)
         r = _solve(quv, xyz, K, w, 2000, min_inliers)
-        if r.ok and (weak is None or r.num_inliers > weak.inliers):
-            return RefineResult(True, "", r.cam_from_world, r.num_inliers, len(quv), sorted(map(int, ids)), "retrieval")
+        if r.ok and (weak is None or r.num_inliers > weak.num_inliers):
+            r.keyframes, r.mode = sorted(map(int, ids)), "retrieval"
+            return r
         reason = f"{reason}; keyframes by descriptor: {r.reason}" if tried else f"keyframes by descriptor: {r.reason}"
-    return weak or RefineResult(False, reason)
+    return weak or PnPResult.failed(reason)

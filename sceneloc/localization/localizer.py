@@ -19,7 +19,7 @@ import numpy as np
 from sceneloc.errors import InputError
 from sceneloc.geometry import camera_center, invert_rigid, quat_wxyz_from_matrix
 from sceneloc.localization import pnp
-from sceneloc.localization.keyframes import refine_pose
+from sceneloc.localization.keyframes import confident, refine_pose
 from sceneloc.localization.pnp import ROBUST_SCALE, PnPResult, inlier_spread, refine_lm, refine_robust, solve_pose
 from sceneloc.localization.queries import CameraOption, Query, prepare_query
 from sceneloc.network import int8
@@ -218,16 +218,16 @@ class Localizer:
         kr = refine_pose(self.model.keyframes, gray, res.K, res.cam_from_world if res.ok else None, gem_c,
                          corners=corners)
         t_polish = res.time_ms_ransac
-        if res.ok and not kr.confident:
+        if res.ok and not confident(kr):
             again = refine_pose(self.model.keyframes, gray, res.K, polish_network_pose(), None, corners=corners)
-            if again.ok and (again.confident or not kr.ok or again.inliers > kr.inliers):
+            if again.ok and (confident(again) or not kr.ok or again.num_inliers > kr.num_inliers):
                 kr = again
         t_polish = res.time_ms_ransac - t_polish  # counted as the network's, not the keyframes'
         if kr.ok and self._too_far(kr.cam_from_world):
             kr.ok = False
         if kr.ok:
             res.status, res.reason, res.cam_from_world = "ok", "", kr.cam_from_world
-            res.refinement, res.keyframe_mode, res.keyframe_inliers = "keyframes", kr.mode, kr.inliers
+            res.refinement, res.keyframe_mode, res.keyframe_inliers = "keyframes", kr.mode, kr.num_inliers
         elif not res.ok:  # both failed: say why for both
             res.reason = f"{res.reason}; {kr.reason or 'keyframes: the pose is implausibly far from the scene'}"
         res.time_ms_keyframes = 1000 * (time.perf_counter() - t) - t_polish

@@ -44,7 +44,10 @@ FLAG_NAMES = {
 
 @dataclass
 class PnPResult:
-    """Outcome of :func:`solve_pose`. ``cam_from_world`` is None unless ``ok``."""
+    """A pose from 2D-3D correspondences: the network's cells (:func:`solve_pose`) or ORB matches with keyframes
+    (:func:`sceneloc.localization.keyframes.refine_pose`, which fills ``keyframes`` and ``mode``).
+    ``cam_from_world`` is None unless ``ok``. The stage's own result is
+    :class:`sceneloc.localization.localizer.LocalizationResult`."""
 
     ok: bool
     reason: str  # empty when ok; else why there is no pose
@@ -54,6 +57,12 @@ class PnPResult:
     reprojection_errors_px: np.ndarray = field(repr=False)  # (n,) under the final pose; inf behind camera / no pose
     time_ms_ransac: float = 0.0
     time_ms_refine: float = 0.0
+    keyframes: list[int] = field(default_factory=list)  # keyframes matched (refine_pose)
+    mode: str = ""  # refine_pose: "prior" (keyframes near the network's pose) or "retrieval" (by descriptor)
+
+    @classmethod
+    def failed(cls, reason: str, num_points: int = 0) -> PnPResult:
+        return cls(False, reason, None, np.zeros(num_points, bool), num_points, np.full(num_points, np.inf))
 
     @property
     def num_inliers(self) -> int:

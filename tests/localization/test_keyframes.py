@@ -87,7 +87,7 @@ def test_prior_pose_is_refined_to_millimetres(kf_scene, keyframes):
         assert r.ok and r.mode == "prior", (f.name, r.reason)
         dt, dr = pose_error(r.cam_from_world, f.cam_from_world)
         assert dt < 0.02 and np.degrees(dr) < 0.5, (f.name, dt, np.degrees(dr))  # keyframes here are far apart
-        assert r.inliers >= 30 and len(r.keyframes) == 3
+        assert r.num_inliers >= 30 and len(r.keyframes) == 3
         errors.append(dt)
     assert np.median(errors) < 0.005, errors
 
