@@ -67,8 +67,8 @@ def pick_device(device: str = "auto") -> torch.device:
 def cpu_has_fast_bf16() -> bool:
     """Whether this CPU computes in bf16 natively (AMX or AVX-512 BF16).
 
-    Measured: with AMX, bf16 runs the encoder about 4x faster than fp32; on an AVX-512 CPU without BF16 it
-    runs 2.6x slower (320x240 on one thread: 206 ms against 79 ms), so bf16 is used only where it pays.
+    bf16 is used only where it pays: with AMX it runs the encoder several times faster than fp32, on an AVX-512
+    CPU without BF16 several times slower (docs/experiments/2026-12-16_cpu-without-bf16.md).
     """
     import torch
 

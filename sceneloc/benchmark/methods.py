@@ -100,12 +100,10 @@ def sift_map_options(scene: Scene) -> dict:
     """The sift baseline's ``map_images`` options for a scene (its queries then use the same first octave).
 
     From 640x480 up, SIFT starts at each image's own size (first octave 0, hloc's setting) instead of COLMAP's
-    2x upsampled start. On the default synthetic room (600 training and 300 test frames at 640x480, 2 cores,
-    2026-12-17) the baseline then localized 300 of 300 test frames (all within 2 cm / 2 deg, median 0.08 cm)
-    where COLMAP's default localized 294 (98.0%, median 0.03 cm), and built its map in 196 s instead of 691
-    and answered in 323 ms instead of 1112. Smaller images keep the upsampled octave: at 160x120 the first
-    octave 0 left so few features that 3 of 16 test frames localized. 8 nearby cameras are matched per image
-    (``sceneloc map`` uses 15): with 15 the same accuracy took 266 s.
+    2x upsampled start: more frames localized, a map built in a third of the time and faster queries. Smaller
+    images keep the upsampled octave (too few features otherwise). 8 nearby cameras are matched per image
+    (``sceneloc map`` uses 15) at the same accuracy in less time. Figures: docs/method.md, "Figures behind the
+    code".
     """
     return {"first_octave": 0 if scene.width * scene.height >= 640 * 480 else -1, "pose_neighbours": 8}
 

@@ -57,9 +57,9 @@ def select_scenes(data: Path, names: list[str] | None) -> list[Path]:
     return [by_name[n] for n in names]
 
 
-# Side by side on 2 cores, sceneloc trains on one: on a CPU without native bf16 that gave 57.3% within
-# 5 cm / 5 deg after 10 minutes against 83.3% on both cores, and the run was no shorter, since the sift map
-# took 23.5 minutes on its core. With 4 or more cores sceneloc keeps most of them.
+# Side by side on 2 cores, sceneloc would train on one: far less accurate in the same minutes, and the run was no
+# shorter, since the SIFT map took longer on its core (docs/method.md, "Figures behind the code"). With 4 or more
+# cores sceneloc keeps most of them.
 PARALLEL_MIN_CORES = 4
 
 

@@ -22,15 +22,12 @@ RETRIEVAL_KEYFRAMES = 3  # keyframes matched when it did not
 GATE_PX = 40.0  # at 640 px width: a match must reproject this close under the network's pose
 THRESHOLD_PX = 3.0  # RANSAC threshold at 640 px width (ORB corners are within a pixel or two)
 MIN_INLIERS = 30
-# without the network's pose nothing gates the matches, so a share of them must agree too. On a barely trained
-# test model a wrong pose had 32 inliers of 259 matches (12%); in the default room's hard test frames right ones
-# had 42-57 of 110-134 (33-45%), and elsewhere 65-511 (more than 40%)
+# without the network's pose nothing gates the matches, so a share of them must agree too: wrong poses stayed
+# well under a quarter, right ones above a third (docs/method.md, "Figures behind the code")
 RETRIEVAL_MIN_SHARE = 0.25
-# near a wrong network pose the gate lets through matches that agree by chance: two wrong poses (0.67 and 0.80 m
-# off) had 11% and 23% of their gated matches as inliers (55 of 496, 216 of 934), where the 922 right ones on
-# four models (5- and 1-minute, two rooms, lifted and triangulated points) had at least 51%, and those of a small
-# test scene's rough triangulated points 25-59%. So a pose with fewer must beat what retrieval finds, and like a
-# retrieved pose have at least RETRIEVAL_MIN_SHARE (a Lund photo's wrong pose: 33 of 190; right ones 28-50%)
+# near a wrong network pose the gate lets through matches that agree by chance, but fewer than half of them; right
+# poses had at least half (docs/method.md, "Figures behind the code"). So a pose with fewer must beat what
+# retrieval finds, and like a retrieved pose have at least RETRIEVAL_MIN_SHARE
 PRIOR_CONFIDENT_SHARE = 0.5
 
 

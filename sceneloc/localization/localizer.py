@@ -28,13 +28,12 @@ from sceneloc.network.model_file import load_model
 from sceneloc.network.predict import predict_query
 from sceneloc.runtime import one_blas_thread, pick_device
 
-# At 640-pixel image width (the field's usual scale), see threshold_for_width. 20 px measured best with the
-# default 10-minute model on the 300 test frames of the default synthetic room (USAC_FAST; 5cm/5deg):
-# 10 px 62%, 15 px 72%, 20 px 74%, 30 px 72%, 40 px 69% (its coordinates are off by a few cm, so 10 px is too strict).
+# At 640-pixel image width (the field's usual scale), see threshold_for_width. 20 px measured best among 10-40 px
+# (the network's coordinates are off by a few cm, so 10 px is too strict; docs/method.md, "Figures behind the code").
 DEFAULT_THRESHOLD_PX = 20.0
 MAX_CENTER_DISTANCE_SCALES = 10.0  # a camera this many scene radii from the scene centre is implausible
-# Poses from a poor model (benchmarks/bench_localize.py): wrong ones had 20-60 inliers of 1200 cells (< 5%),
-# right ones from a decent model 25-50%. Below 5% a pose is what chance gives, not a localization.
+# Below 5% of the cells as inliers a pose is what chance gives, not a localization: wrong poses of a poor model
+# stayed under it, right ones of a decent model far above (docs/method.md, "Figures behind the code").
 DEFAULT_MIN_INLIER_RATIO = 0.05
 MIN_SPREAD_SCALES = 0.01  # inlier points spanning less than 1% of the scene radius cannot fix a pose
 PRECISIONS = ("auto", "int8", "fp32")  # of the encoder at query time (Localizer)

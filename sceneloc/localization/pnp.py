@@ -16,23 +16,18 @@ import pycolmap
 
 from sceneloc.geometry import cam_from_world_from_rvec_tvec, is_rigid, project, rvec_tvec_from_cam_from_world
 
-# Chosen by benchmarks/bench_localize.py (figures in its docstring): OpenCV's USAC (P3P hypotheses, MSAC score)
-# was as accurate as classic P3P RANSAC on ground-truth coordinates with 50% and 80% outliers and localized as
-# many frames from network predictions, at 2x (50%) to 8x (80% outliers) less time; MAGSAC localized fewer
-# frames from network predictions, SQPnP/EPnP hypotheses were slower. USAC's local optimisation (what the
-# USAC_FAST flag adds) is left out, since the LM and Cauchy refinement below do that job: on 150 test frames of
-# the default room it cut RANSAC from 34 to 9 ms (10-minute model; 43 to 13 ms for a 5-minute one) with
-# 5cm/5deg at 82.0% against 81.3% (46.0% against 46.7%). ``flags=None`` selects it; an OpenCV flag
-# (FLAG_NAMES) selects that solver instead.
+# OpenCV's USAC (P3P hypotheses, MSAC score): as accurate as classic P3P RANSAC and several times faster;
+# MAGSAC localized fewer frames, SQPnP/EPnP hypotheses were slower. USAC's local optimisation (what USAC_FAST
+# adds) is left out, since the LM and Cauchy refinement below do that job for less time
+# (benchmarks/bench_localize.py; figures in docs/method.md, "Figures behind the code"). ``flags=None`` selects
+# it; an OpenCV flag (FLAG_NAMES) selects that solver instead.
 DEFAULT_FLAGS = None
 DEFAULT_ITERATIONS = 1000
 DEFAULT_CONFIDENCE = 0.9999
 DEFAULT_MIN_INLIERS = 20
 # Cauchy loss scale of the last refinement, as a fraction of the inlier threshold. Plain least squares lets the
-# inliers far from the pose pull as hard as the good ones; on network predictions (150 frames of the default
-# synthetic scene, 20 px threshold) the Cauchy step raised 5cm/5deg from 93.3% to 96.0% (10-minute model) and
-# from 80.7% to 86.7% (5-minute model) at about 5 ms per query (benchmarks/bench_refine.py); scales 0.1-0.5 of the
-# threshold did about as well.
+# inliers far from the pose pull as hard as the good ones; the Cauchy step raised 5cm/5deg for a few ms a
+# query, and scales 0.1-0.5 did about as well (docs/experiments/2026-12-12_cauchy-refinement.md).
 ROBUST_SCALE = 0.25
 DEFAULT_MIN_SPREAD = 0.02  # inlier points must spread over at least 2% of their depth (second principal axis)
 FLAG_NAMES = {

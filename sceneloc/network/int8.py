@@ -1,11 +1,10 @@
 """An int8 encoder for queries on a CPU (PyTorch's eager post-training quantization, oneDNN kernels).
 
-On a 2-core CPU without AVX-512 the fp32 encoder is compute-bound (its last 3x3 layer runs near the cores'
-fp32 peak), so int8 is the way to a faster query: about 14-21 ms for the encoder at 320x240 against 27-30 ms.
+On a 2-core CPU without AVX-512 the fp32 encoder is compute-bound, so int8 is the way to a faster query.
 Training calibrates the activation ranges on its own views and stores them in the model file
 (``meta["int8"]``); loading builds the int8 encoder from the fp32 weights and those ranges. The first
-layer stays fp32: quantizing its 16-channel output moved the predicted coordinates by 0.9 cm (median), all
-layers after it by 0.26 cm (``benchmarks/bench_int8.py``). The head stays fp32.
+layer stays fp32 (quantizing its 16-channel output moved the coordinates most), and so does the head.
+Figures: docs/experiments/2026-12-17_int8-queries.md and docs/method.md, "Figures behind the code".
 """
 from __future__ import annotations
 

@@ -12,20 +12,17 @@ import cv2
 import numpy as np
 import torch
 
-# 75 keyframes of 1000 corners: 3.3 MB. On a 5-minute model of the default room (150 test
-# frames, guided matching): 150 keyframes gave a median of 0.063 cm (6.5 MB), 75 0.065 cm, 150 of 500 corners 0.097 cm
+# 75 keyframes of 1000 corners (3.3 MB): twice as many were as precise for twice the bytes, fewer corners less
+# precise (docs/experiments/2026-12-18_guided-matching-75-keyframes.md)
 MAX_KEYFRAMES = 75
 ORB_FEATURES = 1000  # per keyframe and per query
 ORB_FAST_THRESHOLD = 10  # OpenCV's default (20) finds too few corners on smooth walls
-# one scale: keyframes are picked near the query, so scales match, and the finest corners pin poses best.
-# benchmarks/bench_keyframes.py on a 10-minute model, default room, 300 test frames (2 keyframes, no Cauchy step):
-# 8 levels 98.7% within 5cm/5deg, median 0.168 cm; 4 levels 99.3%, 0.125 cm; 2 levels 99.7%, 0.114 cm;
-# 1 level 100%, 0.103 cm
+# one scale: keyframes are picked near the query, so scales match, and the finest corners pin poses best
+# (benchmarks/bench_keyframes.py; docs/experiments/2026-12-17_keyframes.md)
 ORB_LEVELS = 1
 # photo collections (``sceneloc map`` folders) are another matter: their views are metres apart and see the same
-# surfaces at other scales. On 22 of Lund's 29 street photos (5-minute model, 7 held out) one scale triangulated
-# 338 points and no held-out photo matched its keyframes; 8 scales (1.2 apart, ORB's default) 1632 points and 3
-# of 7 photos matched, their errors 0.2-3.1% of the scene's depth against the network's 1.2-27%
+# surfaces at other scales; on Lund one scale matched no held-out photo, 8 scales (ORB's default) some
+# (docs/experiments/2026-12-18_guided-matching-75-keyframes.md)
 ORB_LEVELS_PHOTOS = 8
 RATIO = 0.8  # Lowe's ratio test on Hamming distances
 DEPTH_EDGE = 0.05  # a corner whose 5x5 neighbourhood spans more depth than this share of its own is on an edge

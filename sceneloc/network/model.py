@@ -70,8 +70,8 @@ def fuse_conv_bn(module: nn.Module) -> nn.Module:
     """A frozen inference copy of ``module`` with every conv + BatchNorm pair folded into one conv.
 
     Same outputs as ``module.eval()`` up to rounding, without eval-mode BatchNorm's separate pass over every
-    feature map: on a 320x240 view the default encoder went from 38 to 32 ms and the whole network from 47 to
-    43 ms (2 threads, AVX-512 CPU without bf16; ``benchmarks/bench_step.py --threads 2``). Used for queries and for building the feature buffer, never for training.
+    feature map (faster: ``benchmarks/bench_step.py``; docs/method.md, "Figures behind the code"). Used for
+    queries and for building the feature buffer, never for training.
     """
     fused = copy.deepcopy(module).eval()
     for seq in fused.modules():

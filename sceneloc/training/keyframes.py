@@ -35,9 +35,8 @@ from sceneloc.network.model import to_network_input
 from sceneloc.network.predict import resize_for_network
 from sceneloc.scenes.sevenscenes import is_scene_folder, load_scene, read_color
 
-# the nearest other keyframes, whose corners a keyframe's corners are matched with to triangulate them. On a 5-minute
-# model of the default room, 75 keyframes, 150 test frames: 3 partners gave 44.7k points and, by an earlier version,
-# a median of 0.161 cm; 5 gave 51.0k and 0.122 cm; 8 gave 54.5k and 0.119 cm
+# the nearest other keyframes, whose corners a keyframe's corners are matched with to triangulate them: 5 gave
+# nearly all the points and precision of 8 (docs/method.md, "Figures behind the code")
 PARTNERS = 5
 EPIPOLAR_PX = 2.0  # at 640 px width: Sampson distance of a match under the two poses
 REPROJECTION_PX = 2.0  # at 640 px width: a triangulated point must reproject this close in every view it uses
@@ -92,8 +91,7 @@ def build_keyframes(root, encoder: torch.nn.Module, net_K: np.ndarray, max_keyfr
     if not depth and len(views) < 2:
         return None
     # every n-th view, not farthest-point sampling over the poses: queries come from where the camera went, and
-    # farthest-point picks the odd outlying views (75 keyframes, 5-minute model, default room: median 0.074 cm
-    # against 0.065)
+    # farthest-point picks the odd outlying views (a worse median; docs/method.md, "Figures behind the code")
     idx = np.unique(np.linspace(0, len(views) - 1, min(max_keyframes, len(views))).round().astype(int))
     device = next(encoder.parameters()).device
     levels = ORB_LEVELS_PHOTOS if photos else ORB_LEVELS
