@@ -3,42 +3,34 @@
 Folds a trained model's encoder (conv + BatchNorm + ReLU), quantizes it with PyTorch's eager post-training
 quantization (per-channel int8 weights, per-tensor uint8 activations calibrated on every 20th training view),
 keeps the head in fp32, and scores fp32 against int8 variants on the test frames with the localizer's RANSAC
-settings. The row "shipped" is what ``sceneloc localize`` runs (``sceneloc.int8``, calibrated on 12 views).
+settings. The row "shipped" is what ``sceneloc localize`` runs (``sceneloc.network.int8``, calibrated on 12 views).
 
     python benchmarks/bench_int8.py MODEL SCENE [--max-test 300] [--threads 2]
 
-Measured 2026-12-17 (AMD EPYC without AVX-512, 2 threads, all 300 test frames of the default room), on four
-models (three 10-minute, one 5-minute), within 5cm/5deg, fp32 -> int8:
-- all layers, oneDNN: 94.7 -> 94.0, 95.0 -> 95.0, 95.0 -> 94.3, 86.3 -> 84.3%; the coordinates moved by 0.9-1.7 cm
-  (median over all cells) and 16-30 cm at the 90th percentile (cells that are wrong anyway move most);
-  the x86 engine was no better and slower; an exact input scale (the grey levels' own) changed nothing;
-- layers 2-8 (the first layer, 1 -> 16 channels, kept fp32; what ships): 94.3, 94.7, 94.3, 87.7%: -1, -1, -2
-  and +4 frames; the coordinates moved by 0.25-0.39 cm (median), 4 cm (p90);
-- layers 7-8 only: 94.7, 94.7, 94.7, 88.3%; 0.12-0.18 cm.
-A fifth model (the whole default benchmark's, trained with its int8 record): fp32 94.7%, layers 2-8 95.0%, the
-row "shipped" 94.7% (0.28 cm).
-So the first layer's output, 16 channels on one scale, is where int8 loses. The encoder took 13-15 ms in int8
-(oneDNN, layers 2-8) against 27-32 ms in fp32 in the same runs (the machine's speed varied by 2x between runs).
-An 8-bit activation range without the x86 engine's reduce_range overflowed and gave 6.3%.
+Prints one table row per variant and writes all rows to the result JSON (benchmarks/README.md).
 """
 from __future__ import annotations
 
 import argparse
 import copy
+import sys
 import time
 import warnings
+from pathlib import Path
 
 import cv2
 import numpy as np
 import torch
 from torch import nn
 
-from sceneloc.benchmark.metrics import frame_errors
 from sceneloc.localization.localizer import DEFAULT_THRESHOLD_PX, threshold_for_width
 from sceneloc.localization.pnp import solve_pose
 from sceneloc.network.model import output_pixel_centers, to_network_input
 from sceneloc.network.model_file import load_model
 from sceneloc.scenes.sevenscenes import load_scene
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # benchmarks/, for common.py, however the script is started
+import common  # noqa: E402
 
 
 def int8_encoder(fused_encoder: nn.Module, calibration: list[torch.Tensor], engine: str,
@@ -78,6 +70,7 @@ def main() -> None:
     ap.add_argument("scene")
     ap.add_argument("--max-test", type=int, default=300)
     ap.add_argument("--threads", type=int, default=2)
+    common.add_results_argument(ap)
     args = ap.parse_args()
     warnings.filterwarnings("ignore", category=UserWarning)  # eager quantization's deprecation notice
     torch.set_num_threads(args.threads)
@@ -90,8 +83,7 @@ def main() -> None:
         rgb = cv2.resize(scene.load_color(frame), (W, H), interpolation=cv2.INTER_AREA)
         return to_network_input(rgb).contiguous(memory_format=torch.channels_last)
 
-    step = max(1, len(scene.test) // args.max_test)
-    frames = scene.test[::step][: args.max_test]
+    frames = common.evenly_spaced(scene.test, args.max_test)
     inputs = [net_input(f) for f in frames]
     w, h = scene.load_color(frames[0]).shape[1::-1]
     uv = output_pixel_centers(H, W).reshape(-1, 2) * [w / W, h / H]
@@ -103,7 +95,7 @@ def main() -> None:
                    for a, b in ((1, 8), (6, 8))}}
     if model.meta.get("int8"):
         encoders["shipped (the model's own calibration)"] = model.int8_encoder
-    reference = None
+    reference, rows = None, []
     print("| encoder | 2cm/2° | 5cm/5° | 10cm/10° | median | encoder ms | coordinates vs fp32 (median / p90) |")
     print("|---|---|---|---|---|---|---|")
     for name, enc in encoders.items():
@@ -118,13 +110,20 @@ def main() -> None:
                 coords.append(xyz)
                 r = solve_pose(uv, xyz, scene.K, threshold_px=thr, min_inlier_ratio=0.05)
                 est.append(r.cam_from_world if r.ok else None)
-        t, rot = frame_errors(est, [f.cam_from_world for f in frames])
-        acc = [100 * np.mean((t < d / 100) & (rot < d)) for d in (2, 5, 10)]
+        score = common.score_frames(est, frames)
         coords = np.stack(coords)
         reference = coords if reference is None else reference
         diff = 100 * np.linalg.norm(coords - reference, axis=2)
-        print(f"| {name} | {acc[0]:.1f}% | {acc[1]:.1f}% | {acc[2]:.1f}% | {100 * np.median(t):.2f} cm | "
+        rows.append({"encoder": name, **score, "encoder_ms_median": float(np.median(ms)),
+                     "coordinates_moved_cm_median": float(np.median(diff)),
+                     "coordinates_moved_cm_p90": float(np.percentile(diff, 90))})
+        print(f"| {name} | {100 * score['acc_2cm_2deg']:.1f}% | {100 * score['acc_5cm_5deg']:.1f}% | "
+              f"{100 * score['acc_10cm_10deg']:.1f}% | {100 * score['median_t_m']:.2f} cm | "
               f"{np.median(ms):.1f} | {np.median(diff):.2f} / {np.percentile(diff, 90):.2f} cm |", flush=True)
+    path = common.write_results(common.results_path("bench_int8", args.results), {
+        "model": args.model, "scene": args.scene, "test_frames": len(frames), "threads": args.threads,
+        "calibration_views": len(calibration), "rows": rows})
+    print(f"result: {path}")
 
 
 if __name__ == "__main__":

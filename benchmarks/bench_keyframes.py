@@ -1,8 +1,9 @@
-"""Keyframe refinement (sceneloc/keyframes.py): what it adds to a trained model's queries.
+"""Keyframe refinement (sceneloc/localization/keyframes.py): what it adds to a trained model's queries.
 
 Builds keyframes for MODEL from SCENE's training views (as training does at its end), writes the model with
 them to OUT (default: MODEL's name + ``.kf.pt``), then localizes the test frames with ``Localizer`` with and
-without the refinement, alternating per frame so that both see the same machine load.
+without the refinement, alternating per frame so that both see the same machine load. Prints both scores and
+writes them to the result JSON (benchmarks/README.md).
 
     python benchmarks/bench_keyframes.py MODEL SCENE [--keyframes 75] [--lift depth|triangulation] [--max-test 300]
 
@@ -12,6 +13,7 @@ as training does for scenes without depth.
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 from pathlib import Path
 
@@ -26,6 +28,9 @@ from sceneloc.network.model import fuse_conv_bn
 from sceneloc.network.model_file import load_model, read_model_payload
 from sceneloc.scenes.sevenscenes import load_scene
 from sceneloc.training.keyframes import build_keyframes
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # benchmarks/, for common.py, however the script is started
+import common  # noqa: E402
 
 
 def with_keyframes(model_path: Path, scene: Path, out: Path, count: int, lift: str = "depth") -> tuple[float, int]:
@@ -47,12 +52,11 @@ def with_keyframes(model_path: Path, scene: Path, out: Path, count: int, lift: s
     return secs, int(kf.offsets[-1])
 
 
-def summary(name: str, est: list, gt: list, ms: list[float]) -> str:
-    t, r = frame_errors(est, gt)
-    acc = lambda c: 100 * np.mean((t < c / 100) & (r < c))  # noqa: E731
-    return (f"{name:10s} 2cm/2deg {acc(2):5.1f}%  5cm/5deg {acc(5):5.1f}%  10cm/10deg {acc(10):5.1f}%  "
-            f"median {100 * np.median(t):.3f} cm / {np.median(r):.3f} deg  query median {np.median(ms):.1f} ms "
-            f"(p90 {np.percentile(ms, 90):.1f})")
+def summary(name: str, s: dict) -> str:
+    """One line of a ``common.score_frames`` entry."""
+    return (f"{name:10s} 2cm/2deg {100 * s['acc_2cm_2deg']:5.1f}%  5cm/5deg {100 * s['acc_5cm_5deg']:5.1f}%  "
+            f"10cm/10deg {100 * s['acc_10cm_10deg']:5.1f}%  median {100 * s['median_t_m']:.3f} cm / "
+            f"{s['median_r_deg']:.3f} deg  query median {s['query_ms_median']:.1f} ms (p90 {s['query_ms_p90']:.1f})")
 
 
 def main() -> None:
@@ -65,6 +69,7 @@ def main() -> None:
     ap.add_argument("--max-test", type=int, default=300)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--precision", default="auto")
+    common.add_results_argument(ap)
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     out = a.out or a.model.with_suffix(".kf.pt")
@@ -72,7 +77,7 @@ def main() -> None:
     print(f"{a.keyframes} keyframes ({a.lift}), {points} points, built in {secs:.1f} s; {out} is {out.stat().st_size / 1e6:.1f} MB "
           f"(without: {a.model.stat().st_size / 1e6:.1f} MB)")
     scene = load_scene(a.scene)
-    test = scene.test[:: max(1, len(scene.test) // a.max_test)][: a.max_test]
+    test = common.evenly_spaced(scene.test, a.max_test)
     locs = {"network": Localizer(out, precision=a.precision, refine="none"),
             "keyframes": Localizer(out, precision=a.precision, refine="keyframes")}
     est = {k: [] for k in locs}
@@ -87,14 +92,23 @@ def main() -> None:
             if k == "keyframes":
                 modes.append(r.keyframe_mode or "none")
                 kf_ms.append(r.time_ms_keyframes)
-    gt = [f.cam_from_world for f in test]
+    scores = {k: common.score_frames(est[k], test, ms[k]) for k in locs}
     print(f"{len(test)} test frames, encoder in {locs['network'].precision}")
     for k in locs:
-        print(summary(k, est[k], gt, ms[k]))
+        print(summary(k, scores[k]))
     print(f"keyframe step median {np.median(kf_ms):.1f} ms; poses from keyframes near the network's pose "
           f"{modes.count('prior')}, by retrieval {modes.count('retrieval')}, network only {modes.count('none')}")
-    t, r = frame_errors(est["keyframes"], gt)
-    print("frames not within 5cm/5deg:", [i for i in range(len(test)) if not (t[i] < 0.05 and r[i] < 5)])
+    t, r = frame_errors(est["keyframes"], [f.cam_from_world for f in test])
+    missed = [i for i in range(len(test)) if not (t[i] < 0.05 and r[i] < 5)]
+    print("frames not within 5cm/5deg:", missed)
+    path = common.write_results(common.results_path("bench_keyframes", a.results), {
+        "model": str(a.model), "scene": str(a.scene), "model_with_keyframes": str(out), "keyframes": a.keyframes,
+        "lift": a.lift, "points": points, "build_s": secs, "bytes": out.stat().st_size,
+        "bytes_without": a.model.stat().st_size, "test_frames": len(test), "precision": locs["network"].precision,
+        "threads": a.threads, "methods": scores, "keyframe_step_ms_median": float(np.median(kf_ms)),
+        "keyframe_modes": {m: modes.count(m) for m in ("prior", "retrieval", "none")},
+        "frames_not_within_5cm_5deg": missed})
+    print(f"result: {path}")
 
 
 if __name__ == "__main__":

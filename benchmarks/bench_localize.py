@@ -1,6 +1,6 @@
 """Benchmark of ``sceneloc localize``: time per 640x480 query (network / RANSAC split) and PnP variants.
 
-    python benchmarks/bench_localize.py [--scene DIR] [--model MODEL] [--out bench.json]
+    python benchmarks/bench_localize.py [--scene DIR] [--model MODEL] [--frames 12] [--threads 2] [--out JSON]
 
 Without --scene a 640x480 synthetic scene is rendered into a temporary folder. Three parts:
 A. PnP variants (solver flags, thresholds, iterations) on ground-truth scene coordinates of the test frames
@@ -11,45 +11,12 @@ B. The same variants on network predictions. Without --model a model is trained 
 C. The full query (read image, network, RANSAC + refinement) through ``Localizer`` with the default
    architecture at 640x480 input (``--model``, else random weights: the network time does not depend on
    them, and RANSAC on random predictions runs all its iterations, the worst case).
-All timings are medians over frames, on however many cores torch is given (``--threads``, default 2).
-
-Measured 2026-12-12 on the 2-core development machine while other jobs kept it at a load of 7-10 (so
-absolute times are pessimistic), 12 test frames of a rendered 640x480 room (80 training frames):
-    python benchmarks/bench_localize.py --scene ROOM640 --model SMALL320.pt --frames 12 --threads 1
-  A. ground truth + 1 px noise, 4800 cells, 10 px, 1000 iterations (ms median; all variants 0.04-0.05 cm,
-     0.06 deg, 100% within 5 cm/5 deg, except SQPnP at 80%: 75%):
-       outliers   P3P   AP3P  SQPnP  USAC_FAST  USAC_DEFAULT  USAC_MAGSAC
-       50%        29    31    80     17         23            22
-       80%        174   190   248    17         18            25
-     threshold 5/10/20 px: same accuracy. P3P with 100 iterations at 80% outliers: 33% localized (the
-     rest found no pose above 5% inliers); 10000 iterations: 1000 ms, no better than 1000.
-  B. on predictions of a small network fitted for 800 iterations at 320x240 (1200 cells; too coarse to be
-     accurate: at 10 px no variant reaches 5% inliers, at 20 px P3P and USAC_FAST localize 83% of training
-     frames at 91 / 68 cm median, 62 / 28 ms); MAGSAC and USAC_DEFAULT were no better than USAC_FAST.
-     => USAC_FAST, 1000 iterations, LM refinement.
-  B'. later, with the default 10-minute `sceneloc train` model (room640.pt, 30 test frames, 1 thread):
-     `--model runs/models/room640.pt --frames 30 --threads 1`: USAC_FAST 10 px 60% within 5 cm/5 deg (9.9 ms),
-     20 px 63% (8.9 ms), MAGSAC 10 px 77% (23 ms), P3P 10 px 67% (25 ms). On all 300 test frames (USAC_FAST):
-     10 px 62%, 15 px 72%, 20 px 74%, 30 px 72%, 40 px 69%; MAGSAC 20 px 73% => default threshold 20 px.
-     Full query through Localizer: 22.9 ms median (network 6.9 ms at the model's 320x240, RANSAC 9.4 ms).
-  C. full query (reading the PNG, network, RANSAC, refinement), default architecture at 640x480 input:
-       1 torch thread: 72.7 ms median (network 47.1 ms, RANSAC + refinement 12.5 ms; random weights, so
-       RANSAC ran to failure, its worst case); small model: 35 ms (network 3.7 ms).
-       2 torch threads on the same loaded machine: 1104 ms (network 886 ms): when the cores are shared,
-       torch's second thread makes the network ~20x slower (a single thread is the safe choice there).
-  D. 2026-12-16, AVX-512 CPU without AMX, 2 threads, 150 test frames, a 10-minute model (81.3% within 5cm/5deg):
-     USAC_FAST's local optimisation cost 34 ms a query and gained nothing over what the LM + Cauchy refinement
-     that follows does anyway: USAC with LOCAL_OPTIM_NULL and an LSQ polish ("usac_nolo", now the default)
-     took 9 ms with 82.0% (5-minute model: 13 against 43 ms, 46.0% against 46.7%). Rerun with this tool,
-     `--scene ROOM640 --model MODEL10 --frames 30 --threads 2` (ms include the refinement): B, 20 px, test frames:
-     usac_nolo 24.8 ms 80.0%, usac_fast 61.1 ms 76.7%; A (ground truth, 50% / 80% outliers, 10 px): the same
-     0.08 / 0.11 cm for both, usac_nolo 31 / 42 ms, usac_fast 43 / 51 ms.
+All timings are medians over frames, on however many cores torch is given (``--threads``, default 2). The
+figures go to the result JSON (``--out``; benchmarks/README.md).
 """
-
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import tempfile
 import time
@@ -58,13 +25,19 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from sceneloc.geometry import backproject_depth, pose_error
-from sceneloc.localization.localizer import DEFAULT_MIN_INLIER_RATIO
+from sceneloc.benchmark.metrics import accuracy, frame_errors
+from sceneloc.geometry import backproject_depth
+from sceneloc.localization.localizer import DEFAULT_MIN_INLIER_RATIO, Localizer
 from sceneloc.localization.pnp import FLAG_NAMES, solve_pose
 from sceneloc.network.model import OUTPUT_STRIDE, SceneCoordNet
-from sceneloc.network.model_file import save_model
+from sceneloc.network.model_file import load_model, save_model
 from sceneloc.network.predict import predict_coords
 from sceneloc.scenes.sevenscenes import load_scene
+from sceneloc.scenes.synthetic import synth_scene
+from sceneloc.training.trainer import train
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # benchmarks/, for common.py, however the script is started
+import common  # noqa: E402
 
 
 def gt_cells(scene, frame) -> tuple[np.ndarray, np.ndarray]:
@@ -84,21 +57,18 @@ def corrupt(uv, xyz, outlier_fraction, noise_px, rng):
     return uv + rng.normal(0, noise_px, uv.shape), xyz
 
 
-def evaluate(cases, K, gts, **kw) -> dict:
+def evaluate_pnp(cases, K, gts, **kw) -> dict:
     """Run solve_pose on each (uv, xyz); medians of time and error, and accuracy buckets."""
-    t, dt, dr, ok = [], [], [], []
-    for (uv, xyz), gt in zip(cases, gts):
+    t, est = [], []
+    for uv, xyz in cases:
         t0 = time.perf_counter()
         r = solve_pose(uv, xyz, K, **kw)
         t.append(1000 * (time.perf_counter() - t0))
-        e = pose_error(r.cam_from_world, gt) if r.ok else (np.inf, np.inf)
-        dt.append(e[0])
-        dr.append(np.degrees(e[1]))
-        ok.append(r.ok)
-    dt, dr = np.array(dt), np.array(dr)
-    return {"ms": round(float(np.median(t)), 2), "localized": float(np.mean(ok)),
+        est.append(r.cam_from_world if r.ok else None)
+    dt, dr = frame_errors(est, gts)
+    return {"ms": round(float(np.median(t)), 2), "localized": float(np.mean([e is not None for e in est])),
             "median_cm": round(float(np.median(dt) * 100), 2), "median_deg": round(float(np.median(dr)), 3),
-            "5cm5deg": float(np.mean((dt < 0.05) & (dr < 5))), "10cm10deg": float(np.mean((dt < 0.10) & (dr < 10)))}
+            "5cm5deg": accuracy(dt, dr, 0.05, 5.0), "10cm10deg": accuracy(dt, dr, 0.10, 10.0)}
 
 
 VARIANTS = [(f, 10.0, 1000) for f in ("p3p", "ap3p", "sqpnp", "usac_nolo", "usac_fast", "usac_default", "usac_magsac")] + \
@@ -109,7 +79,7 @@ VARIANTS = [(f, 10.0, 1000) for f in ("p3p", "ap3p", "sqpnp", "usac_nolo", "usac
 def compare_variants(cases, K, gts, width: int) -> list[dict]:
     rows = []
     for flag, thr, it in VARIANTS:
-        res = evaluate(cases, K, gts, threshold_px=thr * width / 640, iterations=it, flags=FLAG_NAMES[flag],
+        res = evaluate_pnp(cases, K, gts, threshold_px=thr * width / 640, iterations=it, flags=FLAG_NAMES[flag],
                        min_inlier_ratio=DEFAULT_MIN_INLIER_RATIO)  # as the localizer does
         rows.append({"flags": flag, "threshold_px_640": thr, "iterations": it, **res})
         print(f"  {flag:13s} thr {thr:4.0f} it {it:5d}: {res}", flush=True)
@@ -118,8 +88,6 @@ def compare_variants(cases, K, gts, width: int) -> list[dict]:
 
 def fit_small_model(scene, path: Path, iterations: int = 800, seed: int = 0) -> Path:
     """A quickly trained stand-in model (``sceneloc.train`` with an iteration budget, one thread)."""
-    from sceneloc.training.trainer import train
-
     return train(scene.root, path, minutes=None, iterations=iterations, supervision="depth", device="cpu",
                  seed=seed, threads=1, progress=False).model_path
 
@@ -132,8 +100,6 @@ def random_default_model(scene, path: Path) -> Path:
 
 
 def time_queries(model_path: Path, frames, repeats: int = 1) -> dict:
-    from sceneloc.localization.localizer import Localizer
-
     loc = Localizer(model_path, device="cpu")
     loc.localize(frames[0].color_path)  # warm-up (first call allocates)
     rs = [loc.localize(f.color_path) for _ in range(repeats) for f in frames]
@@ -151,22 +117,19 @@ def main(argv=None) -> int:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--fit-iterations", type=int, default=800)
     ap.add_argument("--fit-out", help="where to keep the fitted small model (reuse it with --model)")
-    ap.add_argument("--out", help="write the figures as JSON")
+    common.add_results_argument(ap, "--out")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     tmp = Path(tempfile.mkdtemp(prefix="bench_localize_"))
     if args.scene:
         scene = load_scene(args.scene)
     else:
-        from sceneloc.scenes.synthetic import synth_scene
-
         print("rendering a 640x480 scene ...", flush=True)
         scene = load_scene(synth_scene(tmp / "room", frames=40, train_seqs=2, test_seqs=1, width=640, height=480,
                                        seed=5, progress=False))
-    frames = scene.test[:: max(1, len(scene.test) // args.frames)][: args.frames]
+    frames = common.evenly_spaced(scene.test, args.frames)
     gts = [f.cam_from_world for f in frames]
-    report = {"scene": str(scene.root), "size": [scene.width, scene.height], "threads": args.threads,
-              "torch": torch.__version__}
+    report = {"scene": str(scene.root), "size": [scene.width, scene.height], "threads": args.threads}
 
     print("A. PnP variants on ground-truth coordinates + outliers (1 px noise):", flush=True)
     rng = np.random.default_rng(0)
@@ -183,10 +146,8 @@ def main(argv=None) -> int:
         model = fit_small_model(scene, Path(args.fit_out) if args.fit_out else tmp / "small.pt",
                                 iterations=args.fit_iterations)
         report["small_model_fit_s"] = round(time.perf_counter() - t0, 1)
-    from sceneloc.network.model_file import load_model
-
     m = load_model(model, "cpu")
-    for split, fr in (("test", frames), ("train", scene.train[:: max(1, len(scene.train) // args.frames)][: args.frames])):
+    for split, fr in (("test", frames), ("train", common.evenly_spaced(scene.train, args.frames))):
         print(f"B. PnP variants on network predictions ({split} frames, model {model.name}):", flush=True)
         cases = [predict_coords(m, scene.load_color(f), scene.K) for f in fr]
         cases = [(uv, xyz) for xyz, uv in cases]
@@ -199,8 +160,8 @@ def main(argv=None) -> int:
     rnd = random_default_model(scene, tmp / "random_default.pt")
     report["query_default_arch_random"] = time_queries(rnd, frames)
     print(f"  default architecture, random weights: {report['query_default_arch_random']}", flush=True)
-    if args.out:
-        Path(args.out).write_text(json.dumps(report, indent=1) + "\n")
+    path = common.write_results(common.results_path("bench_localize", args.out), report)
+    print(f"result: {path}")
     return 0
 
 

@@ -4,26 +4,26 @@
 
 For each frame count it renders one lap of a synthetic 640x480 room (cached in OUT), maps it with
 ``sceneloc.map_images`` (matcher ``auto``: exhaustive up to 40 images, sequential above), aligns the map to
-the ground truth and prints extraction, matching and mapping times with the residuals. A JSON report with
-all figures goes to OUT/bench_map_<frames>.json. Not a test: timings depend on the machine (give its core count);
-``*_cpu_s`` are CPU seconds of all threads, which stay meaningful when others share the cores.
+the ground truth and prints extraction, matching and mapping times with the residuals; all figures go to the
+result JSON (benchmarks/README.md). Not a test: timings depend on the machine (the result records its CPU and
+core count); ``*_cpu_s`` are CPU seconds of all threads, which stay meaningful when others share the cores.
 """
 from __future__ import annotations
 
 import argparse
-import json
-import os
-import platform
 import shutil
+import sys
 import time
 from pathlib import Path
 
-from sceneloc.scenes.synthetic import synth_scene  # before pycolmap (import order matters for the renderer)
+from sceneloc.scenes.synthetic import synth_scene  # isort: skip - before pycolmap (import order matters for the renderer)
+from sceneloc.mapping.build import map_images  # isort: skip
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # benchmarks/, for common.py, however the script is started
+import common  # noqa: E402
 
 
 def bench(frames: int, out: Path, width: int, height: int, matcher: str, mapper: str, seed: int) -> dict:
-    from sceneloc.mapping.build import map_images
-
     scene = out / f"scene_{frames}_{width}x{height}_s{seed}"
     t = time.perf_counter()
     if not scene.exists():
@@ -52,16 +52,17 @@ def main() -> None:
     p.add_argument("--matcher", default="auto")
     p.add_argument("--mapper", default="incremental")
     p.add_argument("--seed", type=int, default=1)
+    common.add_results_argument(p)
     args = p.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     rows = [bench(n, args.out, args.width, args.height, args.matcher, args.mapper, args.seed) for n in args.frames]
-    report = {"machine": {"cores": os.cpu_count(), "platform": platform.platform()}, "results": rows}
-    (args.out / f"bench_map_{'-'.join(map(str, args.frames))}.json").write_text(json.dumps(report, indent=2))
+    path = common.write_results(common.results_path("bench_map", args.results), {"results": rows})
     keys = ["frames", "matcher", "extract_s", "extract_cpu_s", "match_s", "match_cpu_s", "map_s", "map_cpu_s",
             "total_s", "registered", "total", "median_center_error_cm", "median_rotation_error_deg"]
     print(" | ".join(keys))
     for row in rows:
         print(" | ".join(str(row.get(k, "-")) for k in keys))
+    print(f"result: {path}")
 
 
 if __name__ == "__main__":

@@ -10,29 +10,33 @@
    alone) and the SIFT baseline localize the test images (undistorted, reference K).
 
 SfM has no metric scale, so translation errors are given relative to the spread of the training cameras
-(the RMS distance of their centres to their mean); rotation errors are in degrees.
+(the RMS distance of their centres to their mean); rotation errors are in degrees. Writes the result JSON
+(benchmarks/README.md) and OUT/bench_real.md; the maps and models stay in OUT.
 
     python benchmarks/bench_real.py ../shared/data/lund --minutes 5 --encoder finetune scratch --out runs/bench_lund
 """
 from __future__ import annotations
 
 import argparse
-import json
 import os
+import sys
 import time
 from pathlib import Path
 
 import numpy as np
 import pycolmap
 
-from sceneloc.benchmark.metrics import json_safe
+from sceneloc.benchmark.metrics import frame_errors
 from sceneloc.benchmark.sift import SiftBaseline
-from sceneloc.geometry import camera_center, pose_error
+from sceneloc.geometry import camera_center
 from sceneloc.localization.localizer import Localizer
 from sceneloc.mapping.build import map_images
 from sceneloc.mapping.map_folder import load_map
 from sceneloc.scenes.sevenscenes import read_color
 from sceneloc.training.trainer import train
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # benchmarks/, for common.py, however the script is started
+import common  # noqa: E402
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
 
@@ -68,6 +72,7 @@ def main() -> None:
     ap.add_argument("--encoder", nargs="+", default=["finetune", "scratch"])
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--out", default="runs/bench_real")
+    common.add_results_argument(ap)
     args = ap.parse_args()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -96,9 +101,8 @@ def main() -> None:
           f"maps in {map_s:.0f} s; alignment RMS {alignment_rms / spread:.2%} of the camera spread", flush=True)
 
     def score(poses: list[np.ndarray | None]) -> dict:
-        errs = [pose_error(p, ref[n]) if p is not None else (np.inf, np.inf) for p, (n, _) in zip(poses, queries)]
-        t_rel = np.array([e[0] / spread for e in errs])
-        r_deg = np.degrees([e[1] for e in errs])
+        t_m, r_deg = frame_errors(poses, [ref[n] for n, _ in queries])  # SfM units, not metres
+        t_rel = t_m / spread
         return {"localized": int(sum(p is not None for p in poses)), "test": len(queries),
                 "t_rel_per_image": t_rel.round(4).tolist(), "r_deg_per_image": r_deg.round(3).tolist(),
                 "median_t_rel": float(np.median(t_rel)), "median_r_deg": float(np.median(r_deg))}
@@ -121,14 +125,15 @@ def main() -> None:
         poses.append(res.cam_from_world if res.status == "ok" else None)
     rows["sift"] = score(poses)
     print("sift", rows["sift"], flush=True)
-    (out / "bench_real.json").write_text(json.dumps(json_safe(
-        {"images": args.images, "train": train_names, "test": [n for n, _ in queries], "minutes": args.minutes,
-         "camera_spread": spread, "alignment_rms_rel": alignment_rms / spread, "rows": rows}), indent=2))
+    path = common.write_results(common.results_path("bench_real", args.results), {
+        "images": args.images, "train": train_names, "test": [n for n, _ in queries], "minutes": args.minutes,
+        "threads": args.threads, "camera_spread": spread, "alignment_rms_rel": alignment_rms / spread, "rows": rows})
     lines = ["| method | localized | median t (% of camera spread) | median r (deg) |", "|---|---|---|---|"]
     for k, v in rows.items():
         lines.append(f"| {k} | {v['localized']}/{v['test']} | {100 * v['median_t_rel']:.1f} | {v['median_r_deg']:.2f} |")
     (out / "bench_real.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
+    print(f"result: {path}")
 
 
 if __name__ == "__main__":

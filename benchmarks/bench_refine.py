@@ -1,36 +1,44 @@
-"""Pose refinement variants on the same network predictions: what the last (robust) step of sceneloc.pnp buys.
+"""Pose refinement variants on the same network predictions: what the last (robust) step of sceneloc's PnP buys.
 
 Predicts scene coordinates once per test frame, then solves each frame's pose with every variant:
 ``lm`` (RANSAC + LM only, ``robust_scale=0``), ``cauchy`` (the default: + pycolmap refinement with a Cauchy
 loss), ``cauchy_s<k>`` (other loss scales, as fractions of the threshold), ``cauchy_without_lm`` (RANSAC, then
-the Cauchy refinement alone: on the 300 test frames of the default room with a 10-minute model, 80.0% within
-5 cm / 5 deg against the default's 86.7%, since the LM rounds also re-collect the inliers) and ``loransac`` (pycolmap's
-LO-RANSAC + refinement instead of OpenCV's RANSAC) and ``lm_trimmed`` (the Cauchy step replaced by two more
-OpenCV LM rounds on the inliers within 1/2, then 1/4 of the threshold: a trimmed least squares).
-
-Measured 2026-12-17 (AMD EPYC, 2 threads, all 300 test frames of the default room, five 10- and 5-minute models):
-``lm_trimmed`` took 7 ms a frame against the default's 13 ms, and scored -0.7 to +0.4 points within 5cm/5deg
-of it (-0.3 on average, about one frame in 300), so the Cauchy step stays.
+the Cauchy refinement alone), ``lm_trimmed`` (the Cauchy step replaced by two more OpenCV LM rounds on the
+inliers within 1/2, then 1/4 of the threshold: a trimmed least squares) and ``loransac`` (pycolmap's LO-RANSAC +
+refinement instead of OpenCV's RANSAC). Prints one table row per variant and writes all rows to the result JSON
+(benchmarks/README.md).
 
     python benchmarks/bench_refine.py runs/bench_train/model_finetune_depth_10min.pt /work/room640 --max-test 150
 """
 from __future__ import annotations
 
 import argparse
+import sys
 import time
+from pathlib import Path
 
 import cv2
 import numpy as np
 import pycolmap
 import torch
 
-import sceneloc.localization.pnp as pnp
-from sceneloc.benchmark.metrics import frame_errors
-from sceneloc.geometry import cam_from_world_from_rvec_tvec, rvec_tvec_from_cam_from_world
+from sceneloc.geometry import cam_from_world_from_rvec_tvec, is_rigid, rvec_tvec_from_cam_from_world
 from sceneloc.localization.localizer import DEFAULT_THRESHOLD_PX, threshold_for_width
+from sceneloc.localization.pnp import (
+    DEFAULT_MIN_INLIERS,
+    DEFAULT_MIN_SPREAD,
+    inlier_spread,
+    reprojection_errors,
+    solve_pose,
+)
 from sceneloc.network.model_file import load_model
 from sceneloc.network.predict import predict_coords
 from sceneloc.scenes.sevenscenes import load_scene
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # benchmarks/, for common.py, however the script is started
+import common  # noqa: E402
+
+MIN_INLIER_RATIO = 0.05
 
 
 def loransac(uv, xyz, K, width, height, thr):
@@ -45,11 +53,10 @@ def loransac(uv, xyz, K, width, height, thr):
     return T
 
 
-def trimmed_lm(cam_from_world, uv, xyz, inliers, K, scale_px, fractions=(0.5, 0.25)):
-    """In place of pnp._robust_refine: LM on the inliers within shrinking fractions of the threshold."""
-    threshold = scale_px / pnp.ROBUST_SCALE
+def trimmed_lm(cam_from_world, uv, xyz, K, threshold, fractions=(0.5, 0.25)):
+    """LM on the points within shrinking fractions of the threshold (where there are at least 20)."""
     for f in fractions:
-        m = pnp.reprojection_errors(uv, xyz, K, cam_from_world) < f * threshold
+        m = reprojection_errors(uv, xyz, K, cam_from_world) < f * threshold
         if m.sum() < 20:
             break
         r, t = rvec_tvec_from_cam_from_world(cam_from_world)
@@ -59,43 +66,68 @@ def trimmed_lm(cam_from_world, uv, xyz, inliers, K, scale_px, fractions=(0.5, 0.
     return cam_from_world
 
 
+def solve_lm_trimmed(uv, xyz, K, thr, min_inlier_ratio=MIN_INLIER_RATIO):
+    """``solve_pose`` with :func:`trimmed_lm` in place of its Cauchy step: RANSAC + LM (``robust_scale=0``), then
+    the trimmed rounds, kept under the Cauchy step's guard (at least 0.9 of the inliers stay) and checked as
+    ``solve_pose`` checks its final pose. Unlike a trimmed step inside ``solve_pose``, a frame whose LM pose
+    fails those checks stays failed even where the trimmed pose would pass them (rare: it needs 20 inliers within
+    half the threshold, and a pose that then gains enough inliers or spread). None: no pose."""
+    uv, xyz = np.asarray(uv, np.float64).reshape(-1, 2), np.asarray(xyz, np.float64).reshape(-1, 3)  # as solve_pose
+    r = solve_pose(uv, xyz, K, threshold_px=thr, min_inlier_ratio=min_inlier_ratio, robust_scale=0.0)
+    if not r.ok:
+        return None
+    pose = trimmed_lm(r.cam_from_world, uv, xyz, K, thr)
+    inliers = reprojection_errors(uv, xyz, K, pose) < thr
+    if inliers.sum() < 0.9 * r.num_inliers:
+        return r.cam_from_world
+    if not is_rigid(pose) or inliers.sum() < max(DEFAULT_MIN_INLIERS, 4) or inliers.mean() < min_inlier_ratio:
+        return None
+    spread, depth = inlier_spread(xyz[inliers], pose)
+    return pose if spread >= DEFAULT_MIN_SPREAD * depth else None
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("model")
     ap.add_argument("scene")
     ap.add_argument("--max-test", type=int, default=150)
     ap.add_argument("--threads", type=int, default=1)
+    common.add_results_argument(ap)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     model = load_model(args.model, torch.device("cpu"))
     scene = load_scene(args.scene)
-    step = max(1, len(scene.test) // args.max_test)
-    frames = scene.test[::step][: args.max_test]
+    frames = common.evenly_spaced(scene.test, args.max_test)
     preds = []
     for f in frames:
         rgb = scene.load_color(f)
         preds.append((*predict_coords(model, rgb, scene.K), rgb.shape[1], rgb.shape[0]))
     variants = {"lm": dict(robust_scale=0.0), "cauchy": {}, "cauchy_s0.1": dict(robust_scale=0.1),
                 "cauchy_s0.5": dict(robust_scale=0.5), "cauchy_without_lm": dict(lm=False)}
-    gt = [f.cam_from_world for f in frames]
     print("| variant | 2cm/2° | 5cm/5° | 10cm/10° | median | solve ms |\n|---|---|---|---|---|---|")
-    robust_refine = pnp._robust_refine
+    rows = []
     for name in [*variants, "lm_trimmed", "loransac"]:
-        pnp._robust_refine = trimmed_lm if name == "lm_trimmed" else robust_refine
         est, ms = [], []
         for xyz, uv, w, h in preds:
             thr = threshold_for_width(DEFAULT_THRESHOLD_PX, w)
             t0 = time.perf_counter()
             if name == "loransac":
                 est.append(loransac(uv, xyz, scene.K, w, h, thr))
+            elif name == "lm_trimmed":
+                est.append(solve_lm_trimmed(uv, xyz, scene.K, thr))
             else:
-                r = pnp.solve_pose(uv, xyz, scene.K, threshold_px=thr, min_inlier_ratio=0.05, **variants.get(name, {}))
+                r = solve_pose(uv, xyz, scene.K, threshold_px=thr, min_inlier_ratio=MIN_INLIER_RATIO,
+                               **variants[name])
                 est.append(r.cam_from_world if r.ok else None)
             ms.append(1000 * (time.perf_counter() - t0))
-        t, r = frame_errors(est, gt)
-        acc = [100 * np.mean((t < d / 100) & (r < d)) for d in (2, 5, 10)]
-        print(f"| {name} | {acc[0]:.1f}% | {acc[1]:.1f}% | {acc[2]:.1f}% | {100 * np.median(t):.2f} cm / "
-              f"{np.median(r):.2f}° | {np.median(ms):.1f} |", flush=True)
+        s = common.score_frames(est, frames)
+        rows.append({"variant": name, **s, "solve_ms_median": float(np.median(ms))})
+        print(f"| {name} | {100 * s['acc_2cm_2deg']:.1f}% | {100 * s['acc_5cm_5deg']:.1f}% | "
+              f"{100 * s['acc_10cm_10deg']:.1f}% | {100 * s['median_t_m']:.2f} cm / {s['median_r_deg']:.2f}° | "
+              f"{np.median(ms):.1f} |", flush=True)
+    path = common.write_results(common.results_path("bench_refine", args.results), {
+        "model": args.model, "scene": args.scene, "test_frames": len(frames), "threads": args.threads, "rows": rows})
+    print(f"result: {path}")
 
 
 if __name__ == "__main__":

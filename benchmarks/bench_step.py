@@ -2,26 +2,30 @@
 
 Training accuracy per minute follows the step rate, and the step rate differs several-fold between CPUs:
 bf16 autocast is fast only with native bf16 (AMX or AVX-512 BF16), so sceneloc uses it only there
-(``sceneloc.model.cpu_has_fast_bf16``). Prints median milliseconds of: an end-to-end training step (8 crops of
+(``sceneloc.runtime.cpu_has_fast_bf16``). Prints median milliseconds of: an end-to-end training step (8 crops of
 128x128, forward, backward, AdamW), a head step on 4096 buffer cells (sceneloc uses 512), the encoder on one 320x240 view (one
 view of the feature buffer) and the network on one 320x240 query, the last two also with BatchNorm folded into
-the convolutions (``_folded``, what sceneloc runs), for each precision and thread count.
+the convolutions (``_folded``, what sceneloc runs), for each precision and thread count, and writes them to the
+result JSON (``--out``; benchmarks/README.md).
 
     python benchmarks/bench_step.py --threads 1 2
 """
 from __future__ import annotations
 
 import argparse
-import json
 import statistics
+import sys
 import time
+from pathlib import Path
 
 import torch
 
-from sceneloc.files import write_text_atomic
 from sceneloc.network.model import SceneCoordNet, fuse_conv_bn
 from sceneloc.runtime import environment
 from sceneloc.training.buffer import head_flat
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # benchmarks/, for common.py, however the script is started
+import common  # noqa: E402
 
 
 def _median_ms(fn, repeats: int, warmup: int = 3) -> float:
@@ -92,9 +96,9 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--threads", type=int, nargs="+", default=[1, 2])
     ap.add_argument("--repeats", type=int, default=10)
-    ap.add_argument("--out", default=None, help="also write the figures to this JSON file")
+    common.add_results_argument(ap, "--out")
     args = ap.parse_args()
-    env = environment("cpu")
+    env = environment("cpu")  # before the loop sets torch's threads
     print(f"cpu: {env['cpu']}, torch capability {torch.backends.cpu.get_cpu_capability()}, "
           f"native bf16: {env['cpu_fast_bf16']}")
     rows = []
@@ -105,8 +109,9 @@ def main() -> None:
             rows.append(row)
             print(f"threads {threads} {row['precision']}: " + ", ".join(
                 f"{k} {v:.0f}" for k, v in row.items() if k.endswith("_ms")), flush=True)
-    if args.out:
-        write_text_atomic(args.out, json.dumps({"environment": env, "rows": rows}, indent=2))
+    path = common.write_results(common.results_path("bench_step", args.out), {"repeats": args.repeats, "rows": rows},
+                                env=env)
+    print(f"result: {path}")
 
 
 if __name__ == "__main__":

@@ -3,11 +3,12 @@
     python benchmarks/bench_synth.py --frames 60
 
 Reports the median per-frame time of the render call and of a whole frame (render + 3 files written), and
-the room build time (textures). The target of the foundation issue is at least 5 frames/s on 2 cores.
+the room build time (textures); writes them to the result JSON (benchmarks/README.md).
 """
 from __future__ import annotations
 
 import argparse
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -15,7 +16,10 @@ from pathlib import Path
 import numpy as np
 
 from sceneloc.geometry import intrinsics_matrix, invert_rigid
-from sceneloc.scenes.synthetic import write_frame, make_room, make_trajectory, render
+from sceneloc.scenes.synthetic import make_room, make_trajectory, render, write_frame
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # benchmarks/, for common.py, however the script is started
+import common  # noqa: E402
 
 
 def main() -> None:
@@ -24,6 +28,7 @@ def main() -> None:
     ap.add_argument("--width", type=int, default=640)
     ap.add_argument("--height", type=int, default=480)
     ap.add_argument("--seed", type=int, default=0)
+    common.add_results_argument(ap)
     args = ap.parse_args()
     t0 = time.perf_counter()
     room = make_room(args.seed)
@@ -46,6 +51,12 @@ def main() -> None:
     print(f"room build (textures, mesh): {t_room:.2f} s; faces {len(room.mesh.faces)}, atlas {room.atlas.shape[0] / 1e6:.1f} M texels")
     print(f"{args.width}x{args.height}, {args.frames} frames: render median {1000 * med_r:.0f} ms, "
           f"render+write median {1000 * med_f:.0f} ms -> {1 / med_f:.1f} frames/s (p90 {1000 * np.percentile(t_frame, 90):.0f} ms)")
+    path = common.write_results(common.results_path("bench_synth", args.results), {
+        "width": args.width, "height": args.height, "frames": args.frames, "seed": args.seed,
+        "room_build_s": t_room, "faces": len(room.mesh.faces), "atlas_texels": int(room.atlas.shape[0]),
+        "render_ms_median": 1000 * med_r, "frame_ms_median": 1000 * med_f,
+        "frame_ms_p90": 1000 * np.percentile(t_frame, 90), "frames_per_s": 1 / med_f})
+    print(f"result: {path}")
 
 
 if __name__ == "__main__":

@@ -1,44 +1,40 @@
-"""Accuracy of `sceneloc train` against training minutes: the curve the train issue asks for.
+"""Accuracy of `sceneloc train` against training minutes (or iterations), per encoder and supervision.
 
-For each budget and supervision, trains a fresh model on the scene's training split (a separate run per
+For each budget, encoder and supervision, trains a fresh model on the scene's training split (a separate run per
 budget, since the schedule follows the budget), localizes the test frames with `sceneloc.Localizer` and
-scores them. Writes OUT/bench_train.json, OUT/bench_train.md and OUT/bench_train.png.
+scores them. Writes the result JSON (benchmarks/README.md), and OUT/bench_train.md, OUT/bench_train.png and
+the models in OUT.
 
     python benchmarks/bench_train.py runs/room --minutes 2 5 10 --supervision depth none --out runs/bench_train
     python benchmarks/bench_train.py runs/room --minutes 1 2 5 10 --encoder pretrained scratch --supervision depth
-    python benchmarks/bench_train.py runs/room --iterations 1500 --encoder finetune --supervision depth
+    python benchmarks/bench_train.py runs/room --iterations 1500 --encoder finetune --supervision depth --threads 1
 
 ``--iterations`` budgets (instead of minutes) compare settings by what a step learns, free of the step-count
-noise of a shared machine (5-minute runs here got 1408 to 2234 steps); time each setting's steps apart.
+noise of a shared machine; time each setting's steps apart. Every other training option is a flag of
+``sceneloc.training.config.TrainConfig`` (``--crop 256``, ``--threads 1``, ...), the same for every run.
 
-Without SCENE (or with --synthetic) it renders the default synthetic scene into OUT/synthetic first.
+Without SCENE it renders the default synthetic scene into OUT/synthetic first.
 """
 from __future__ import annotations
 
 import argparse
-import json
+import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-from sceneloc.benchmark.metrics import frame_errors, json_safe, summarize
 from sceneloc.benchmark.plots import PALETTE, Axes, write_png
-from sceneloc.localization.localizer import Localizer
-from sceneloc.runtime import environment
+from sceneloc.cli.common import add_config_arguments, config_values
 from sceneloc.scenes.sevenscenes import load_scene
 from sceneloc.scenes.synthetic import synth_scene
+from sceneloc.training.config import TrainConfig
 from sceneloc.training.trainer import train
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # benchmarks/, for common.py, however the script is started
+import common  # noqa: E402
 
-def evaluate(model_path: Path, scene, frames) -> dict:
-    loc = Localizer(model_path, device="cpu")
-    results = [loc.localize(f.color_path, K=scene.K, name=f.name) for f in frames]
-    t_m, r_deg = frame_errors([r.cam_from_world if r.ok else None for r in results], [f.cam_from_world for f in frames])
-    out = summarize(t_m, r_deg, [r.time_ms for r in results], None, model_path.stat().st_size)
-    out["network_ms_median"] = float(np.median([r.time_ms_network for r in results]))
-    out["ransac_ms_median"] = float(np.median([r.time_ms_ransac for r in results]))
-    return out
+SWEPT = ("minutes", "iterations", "supervision", "encoder", "seed")  # TrainConfig fields this script sweeps itself
 
 
 def plot(rows: list[dict], path: Path) -> None:
@@ -59,18 +55,6 @@ def plot(rows: list[dict], path: Path) -> None:
     write_png(path, img)
 
 
-def _parse_value(text: str):
-    """'1' -> 1, '0.5' -> 0.5, 'true' -> True, anything else stays a string."""
-    if text.lower() in ("true", "false"):
-        return text.lower() == "true"
-    for kind in (int, float):
-        try:
-            return kind(text)
-        except ValueError:
-            pass
-    return text
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("scene", nargs="?", help="7-Scenes-format scene (default: render the synthetic default)")
@@ -78,12 +62,13 @@ def main() -> None:
     ap.add_argument("--iterations", type=int, nargs="+", default=None,
                     help="iteration budgets instead of --minutes (the phases split the iterations)")
     ap.add_argument("--supervision", nargs="+", default=["depth", "none"])
-    ap.add_argument("--encoder", nargs="+", default=["scratch"], help="pretrained, scratch and/or random")
+    ap.add_argument("--encoder", nargs="+", default=["scratch"], help="one or more of finetune, pretrained, scratch, random")
     ap.add_argument("--max-test", type=int, default=150, help="test frames to localize (evenly spaced)")
     ap.add_argument("--out", default="runs/bench_train")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--train-option", action="append", default=[], metavar="KEY=VALUE",
-                    help="extra trainer options, e.g. crop=256 (repeatable)")
+    common.add_results_argument(ap)
+    add_config_arguments(ap.add_argument_group("training options (TrainConfig, the same for every run)"),
+                         TrainConfig, skip=SWEPT)
     args = ap.parse_args()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -91,14 +76,10 @@ def main() -> None:
     if not args.scene and not (scene_dir / "TrainSplit.txt").exists():
         synth_scene(scene_dir, overwrite=True)
     scene = load_scene(scene_dir)
-    step = max(1, len(scene.test) // args.max_test)
-    frames = scene.test[::step][: args.max_test]
-    extra = {k: _parse_value(v) for k, v in (o.split("=", 1) for o in args.train_option)}
-    for key in ("seed", "minutes", "supervision", "encoder"):
-        if key in extra:
-            ap.error(f"--train-option {key}=...: use --{key} instead")
-    if "device" in extra:
-        ap.error("--train-option device=...: bench_train.py trains and scores on the CPU")
+    frames = common.evenly_spaced(scene.test, args.max_test)
+    # every option but the swept ones (args has those too, as lists); trains and scores on the CPU
+    extra = {k: v for k, v in config_values(args, TrainConfig).items() if k not in SWEPT}
+    results = common.results_path("bench_train", args.results)
     rows = []
     for enc, sup in ((e, s) for e in args.encoder for s in args.supervision):
         budgets = [(None, n) for n in args.iterations] if args.iterations else [(m, None) for m in args.minutes]
@@ -110,14 +91,14 @@ def main() -> None:
             row = {"encoder": enc, "supervision": sup, "minutes": minutes if minutes is not None else round(r.seconds / 60, 2),
                    "phase_steps": r.phase_steps,
                    "budget": f"{minutes:g} min" if iterations is None else f"{iterations} it",
-                   "iterations": r.iterations, "train_s": round(time.time() - t0, 1), **evaluate(model, scene, frames)}
+                   "iterations": r.iterations, "train_s": round(time.time() - t0, 1),
+                   **common.evaluate(model, scene, frames)}
             rows.append(row)
             print(f"{enc:10s} {sup:6s} {row['minutes']:5.1f} min  {r.iterations:6d} it {r.phase_steps}  5cm/5deg {100 * row['acc_5cm_5deg']:5.1f}%  "
                   f"median {100 * (row['median_t_m'] or np.nan):.1f} cm / {row['median_r_deg'] or np.nan:.2f} deg  "
                   f"query {row['query_ms_median']:.0f} ms", flush=True)
-            (out / "bench_train.json").write_text(json.dumps(json_safe(
-                {"scene": str(scene_dir), "test_frames": len(frames), "environment": environment("cpu"),
-                 "train_options": extra, "seed": args.seed, "rows": rows}), indent=2))
+            common.write_results(results, {"scene": str(scene_dir), "test_frames": len(frames),
+                                           "train_options": extra, "seed": args.seed, "rows": rows})
     lines = ["| encoder | supervision | minutes | iterations | 2cm/2° | 5cm/5° | 10cm/10° | median cm | median ° | query ms |",
              "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
@@ -127,6 +108,7 @@ def main() -> None:
     (out / "bench_train.md").write_text("\n".join(lines) + "\n")
     plot(rows, out / "bench_train.png")
     print("\n".join(lines))
+    print(f"result: {results}")
 
 
 if __name__ == "__main__":
