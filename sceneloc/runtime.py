@@ -15,6 +15,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from sceneloc import __version__
 from sceneloc.errors import InputError
 
 if TYPE_CHECKING:
@@ -115,8 +116,6 @@ def environment(device: str) -> dict:
     import kornia
     import pycolmap
     import torch
-
-    from sceneloc import __version__
 
     cpu = platform.processor()
     try:

@@ -30,6 +30,7 @@ def add_config_arguments(p: argparse.ArgumentParser, cls, skip: tuple[str, ...] 
         p.add_argument(f"--{f.name.replace('_', '-')}", type=kind, default=default, help=f.metadata.get("help"), **kw)
 
 
-def config_values(args: argparse.Namespace, cls) -> dict:
-    """The fields of ``cls`` as parsed by :func:`add_config_arguments` (those present in ``args``)."""
-    return {f.name: getattr(args, f.name) for f in dataclasses.fields(cls) if hasattr(args, f.name)}
+def config_values(args: argparse.Namespace, cls, skip: tuple[str, ...] = ()) -> dict:
+    """The fields of ``cls`` as parsed by :func:`add_config_arguments` (those present in ``args``, less ``skip``:
+    the ones a caller parses its own way)."""
+    return {f.name: getattr(args, f.name) for f in dataclasses.fields(cls) if hasattr(args, f.name) and f.name not in skip}

@@ -6,6 +6,7 @@ import json
 import math
 import sys
 
+import torch
 from tqdm import tqdm
 
 from sceneloc.cli.common import add_device_argument
@@ -59,8 +60,6 @@ def run(args) -> int:
     if args.threads is not None:
         if args.threads < 1:
             raise InputError(f"--threads {args.threads}: must be at least 1")
-        import torch
-
         torch.set_num_threads(args.threads)
 
     if args.focal is not None and not (math.isfinite(args.focal) and args.focal > 0):

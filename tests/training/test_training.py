@@ -230,10 +230,8 @@ def test_map_folder_targets_and_tracks_agree_with_geometry(tiny_scene, tmp_path)
 
 
 def test_head_warmup_runs_head_then_end_to_end_then_head(tiny_scene, tmp_path, monkeypatch):
-    from sceneloc.training import buffer
-
     calls = {"batch": 0, "buffer": 0}
-    real_batch, real_buffer = training.make_batch, buffer.build_buffer
+    real_batch, real_buffer = training.make_batch, training.build_buffer
 
     def count_batch(*a, **k):
         calls["batch"] += 1
@@ -244,7 +242,7 @@ def test_head_warmup_runs_head_then_end_to_end_then_head(tiny_scene, tmp_path, m
         return real_buffer(*a, **k)
 
     monkeypatch.setattr(training, "make_batch", count_batch)
-    monkeypatch.setattr(buffer, "build_buffer", count_buffer)
+    monkeypatch.setattr(training, "build_buffer", count_buffer)
     r = training.train(tiny_scene, tmp_path / "m.pt", minutes=None, iterations=30, supervision="depth",
                        head_warmup=0.3, head_fraction=0.3, buffer_passes=1, **FAST)
     # 30 iterations: 9 head steps on the pretrained features, 12 end to end, 9 on the tuned features
