@@ -25,8 +25,9 @@ import torch
 from sceneloc.network.model_file import load_model, save_model
 from sceneloc.scenes.sevenscenes import load_scene
 from sceneloc.training.config import TrainConfig
+from sceneloc.training.objective import phase_context
 from sceneloc.training.sources import load_training_set
-from sceneloc.training.trainer import new_state, phase_context, run_phase, train
+from sceneloc.training.trainer import new_state, run_phase, train
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # benchmarks/, for common.py, however the script is started
 import common  # noqa: E402
@@ -44,7 +45,6 @@ def head_phase(base: Path, scene: Path, out: Path, seconds: float, seed: int, **
                            progress=False)
     state = new_state(("head", "e2e", "head"), phase=2)  # train()'s phases, from the head phase on the buffer
     ctx = phase_context(ts, cfg, torch.device("cpu"))
-    ctx["keyframes"] = None  # the last phase builds none: the variants are scored by the network alone
     run_phase("head", 2, net, ctx, state, seconds, None, out.with_name(out.name + ".ckpt"), None,
               {"loss": [], "inl": []}, True)
     meta = {k: v for k, v in mf.meta.items() if k != "keyframes"}  # the base's keyframes are not in this file

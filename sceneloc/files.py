@@ -88,3 +88,11 @@ def plain(x):
     if isinstance(x, str):  # str subclasses (torch.__version__) are refused by weights_only loading
         return str(x)
     return x
+
+
+def atomic_torch_save(obj, path: Path) -> None:
+    """torch.save straight to a temporary file beside ``path``, then rename (training checkpoints)."""
+    import torch
+
+    with atomic_path(path) as tmp:
+        torch.save(obj, tmp)

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -22,26 +23,20 @@ from tqdm import tqdm
 
 from sceneloc import __version__
 from sceneloc.errors import InputError
-from sceneloc.files import atomic_path
+from sceneloc.files import atomic_torch_save
 from sceneloc.network import int8
 from sceneloc.network.encoders import ENCODERS, FROM_PRETRAINED, FROZEN, fit_batchnorm, pretrained_encoder
+from sceneloc.network.keyframes import Keyframes
 from sceneloc.network.model import OUTPUT_STRIDE, SceneCoordNet, arch_kwargs, encoder_arch, fuse_conv_bn, normalise_gray
 from sceneloc.network.model_file import save_model
 from sceneloc.runtime import autocast, cpu_has_fast_bf16, pick_device
+from sceneloc.training.batches import make_batch
 from sceneloc.training.buffer import build_buffer, head_flat
 from sceneloc.training.config import TrainConfig
 from sceneloc.training.keyframes import build_keyframes
-from sceneloc.training.losses import (
-    angle_error_px,
-    angle_error_world_px,
-    coord_error_px,
-    robust,
-    tau_schedule,
-    world_rays,
-)
+from sceneloc.training.objective import PhaseContext, make_cells, phase_context, scene_loss
 from sceneloc.training.sources import load_training_set
 from sceneloc.training.trainset import TrainingSet
-from sceneloc.training.warp import map_points, warp_to, with_tilt
 
 ARCH = {"name": "sceneloc-fcn", "version": 1, "encoder": "scratch", "encoder_width": 16, "channels": 256,
         "head_hidden": 256, "encoder_last_kernel": 3, "encoder_mid_channels": 256}
@@ -59,52 +54,6 @@ class TrainResult:
     phase_steps: list[int]  # steps of the head warm-up, the end-to-end phase and the head on the buffer
 
 
-# --- batches ---------------------------------------------------------------------------------------
-
-def crop_affine(rng, W, H, crop, scale_range=(2 / 3, 3 / 2), max_rot_deg=15.0) -> np.ndarray:
-    """2x3 A mapping crop pixels to source pixels (COLMAP convention both sides)."""
-    s = math.exp(rng.uniform(math.log(scale_range[0]), math.log(scale_range[1])))  # zoom of the crop
-    a = math.radians(rng.uniform(-max_rot_deg, max_rot_deg))
-    c, si = math.cos(a) / s, math.sin(a) / s
-    L = np.array([[c, -si], [si, c]])
-    half = crop / 2
-    reach = np.abs(L).sum(1) * half  # keep most of the crop inside the image
-    cx = rng.uniform(min(reach[0], W / 2), max(W - reach[0], W / 2))
-    cy = rng.uniform(min(reach[1], H / 2), max(H - reach[1], H / 2))
-    return np.hstack([L, (np.array([cx, cy]) - L @ [half, half])[:, None]])
-
-
-def make_batch(ts: TrainingSet, rng: np.random.Generator, batch: int, crop: int, augment: bool = True,
-               gain_range=(0.9, 1.1), offset: float = 8.0, tilt_deg: float = 0.0):
-    """Warped crops (b, 1, crop, crop) and, per output cell, its frame, source pixel and 3D target.
-
-    ``tilt_deg`` > 0 adds a perspective warp (:func:`tilt_homography`) to the augmentation."""
-    idx = rng.choice(len(ts.images), size=batch, replace=len(ts.images) < batch)
-    H, W = ts.images[0].shape
-    imgs = np.empty((batch, crop, crop), np.float32)
-    g = crop // OUTPUT_STRIDE
-    cells = (np.stack(np.meshgrid(np.arange(g), np.arange(g)), -1).reshape(-1, 2) * OUTPUT_STRIDE
-             + OUTPUT_STRIDE / 2).astype(np.float64)
-    uv_src = np.empty((batch, g * g, 2))
-    for b, i in enumerate(idx):
-        A = crop_affine(rng, W, H, crop) if augment else np.array([[1.0, 0, rng.uniform(0, max(0, W - crop))],
-                                                                      [0, 1.0, rng.uniform(0, max(0, H - crop))]])
-        if augment:
-            A = with_tilt(A, rng, ts.Ks[i], tilt_deg)
-        warped = warp_to(ts.images[i], A, (crop, crop))
-        if augment:  # mild: strong jitter removed the intensity cue and stalled short runs (benchmarks/bench_train.py)
-            warped = warped * rng.uniform(*gain_range) + rng.uniform(-offset, offset)
-        imgs[b] = normalise_gray(warped)
-        uv_src[b] = map_points(A, cells)
-    frame = np.repeat(idx, g * g)
-    uv = uv_src.reshape(-1, 2)
-    inside = (uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H)
-    target, depth = ts.targets_at(frame, uv)
-    return imgs, frame, uv, target, depth, inside
-
-
-# --- training --------------------------------------------------------------------------------------
-
 def _scene_normalisation(ts: TrainingSet) -> tuple[np.ndarray, float]:
     pts = ts.sample_points(20000)
     if len(pts) < 100:  # poses only: centre on the cameras, scale of a room
@@ -114,85 +63,14 @@ def _scene_normalisation(ts: TrainingSet) -> tuple[np.ndarray, float]:
     return c, float(np.linalg.norm(pts - c, axis=1).mean())
 
 
-def atomic_torch_save(obj, path: Path) -> None:
-    with atomic_path(path) as tmp:
-        torch.save(obj, tmp)
-
-
 def checkpoint_path(model_path: Path) -> Path:
     return model_path.with_name(model_path.name + ".ckpt")
-
-
-@dataclass
-class Cells:
-    """Output cells as the losses see them: one row per cell, tensors on the training device."""
-    centre: torch.Tensor  # (n, 3) camera centre of the cell's view, world
-    ray: torch.Tensor  # (n, 3) unit viewing direction of its source pixel, world
-    ray_length: torch.Tensor  # (n,) |K^-1 [u, v, 1]|: camera depth d lies d * ray_length along the ray
-    focal: torch.Tensor  # (n,) pixels
-    target: torch.Tensor  # (n, 3) world target, NaN where none
-    depth: torch.Tensor  # (n,) camera depth of the target (1 where none)
-    frame: np.ndarray  # (n,) view index, for multi-view track lookups
-    uv: np.ndarray  # (n, 2) source pixel
-
-    def take(self, idx: np.ndarray) -> "Cells":
-        i = torch.from_numpy(idx).to(self.centre.device)
-        return Cells(self.centre[i], self.ray[i], self.ray_length[i], self.focal[i], self.target[i], self.depth[i],
-                     self.frame[idx], self.uv[idx])
-
-
-def make_cells(frame: np.ndarray, uv: np.ndarray, target: np.ndarray, depth: np.ndarray, tens, dev) -> Cells:
-    """:class:`Cells` of source pixels ``uv`` in views ``frame``, with ``tens`` = the views' camera tensors."""
-    f_idx = torch.from_numpy(frame).to(dev)
-    R, t, Kinv, focal = (a[f_idx] for a in tens)
-    centre, ray, length = world_rays(torch.from_numpy(uv).float().to(dev), R, t, Kinv)
-    return Cells(centre, ray, length, focal, torch.from_numpy(target).float().to(dev),
-                 torch.from_numpy(depth).float().to(dev), frame, uv)
-
-
-def scene_loss(xyz, cells: Cells, ts: TrainingSet, tens, p: float, state: dict, cfg: TrainConfig, px: float,
-               prior_depth: float, rng, dev) -> tuple[torch.Tensor, torch.Tensor, float]:
-    """The training loss of predicted coordinates (n, 3) for ``cells``.
-
-    Returns (loss, angle errors of the cells in px, soft-clamp threshold used).
-    """
-    ang = angle_error_world_px(xyz, cells.centre, cells.ray, cells.focal)
-    if state.get("tau_start") is None:
-        state["tau_start"] = float(np.clip(ang.median().item(), 50 * px, 1000 * px))
-    # the clamp follows the schedule but never drops below the batch's median error: a threshold far below
-    # the errors leaves no gradient (tanh saturates), which stalls short CPU runs
-    tau = max(tau_schedule(p, state["tau_start"], cfg.tau_end_px * px), float(ang.detach().median()))
-    loss = robust(ang, tau).mean()
-    mv = ts.track_views(cells.frame, cells.uv, rng)
-    if mv is not None:  # multi-view: the same SfM point's angle in another view
-        idx, f2 = torch.from_numpy(mv[0]).to(dev), torch.from_numpy(mv[1]).to(dev)
-        e_mv = angle_error_px(xyz[idx], torch.from_numpy(mv[2]).float().to(dev), *(a[f2] for a in tens))
-        loss = loss + robust(e_mv, max(tau, float(e_mv.detach().median()))).mean()
-    if ts.supervision in ("depth", "sfm"):
-        has = torch.isfinite(cells.target[:, 0])
-        # hand over to the angle loss: weight 1 until `coord_handover` of the phase, then linearly to `coord_weight_end`
-        h = cfg.coord_handover
-        w3d = 1.0 if p < h else 1.0 - (1.0 - cfg.coord_weight_end) * (p - h) / max(1e-9, 1.0 - h)
-        e3d = coord_error_px(xyz[has], cells.target[has], cells.depth[has], cells.focal[has])
-        if len(e3d):
-            loss = loss + w3d * e3d.mean()  # L1-like: a constant pull however far off
-    elif ts.supervision == "none" and p < 0.15:  # warm start: a constant-depth point along each ray (DSAC*)
-        prior = cells.centre + cells.ray * (prior_depth * cells.ray_length)[:, None]
-        e0 = coord_error_px(xyz, prior, torch.full_like(cells.focal, prior_depth), cells.focal)
-        loss = loss + (1 - p / 0.15) * robust(e0, 1000 * px).mean()
-    return loss, ang, tau
 
 
 def new_state(kinds, phase: int = 0) -> dict:
     """Fresh progress of a training whose phases are ``kinds``, starting at ``phase`` (checkpointed as is)."""
     return {"phase": phase, "step": 0, "elapsed": 0.0, "tau_start": None, "phase_step": 0, "phase_elapsed": 0.0,
             "phases": list(kinds), "phase_steps": [0] * len(kinds)}
-
-
-def phase_context(ts: TrainingSet, cfg: TrainConfig, dev: torch.device) -> dict:
-    """What every phase's steps read: the views, their cameras on ``dev``, the config and the loss's scales."""
-    return {"ts": ts, "tens": ts.camera_tensors(dev), "cfg": cfg, "px": ts.images[0].shape[1] / 640.0, "dev": dev,
-            "prior_depth": cfg.prior_depth_m or ts.typical_depth()}
 
 
 def train(scene: str | Path, model_path: str | Path, minutes: float | None = 10.0, iterations: int | None = None,
@@ -272,8 +150,17 @@ def _train(scene, model_path, minutes, iterations, supervision, device, resume, 
     state.setdefault("phase_steps", [0] * len(kinds))  # checkpoints from before phase_steps lack it
     W, H = ts.images[0].shape[1], ts.images[0].shape[0]
     ctx = phase_context(ts, cfg, dev)
-    ctx["scene"] = scene
     recent: dict = {"loss": [], "inl": []}
+    keyframes, keyframe_s, encoder_final = None, 0.0, False
+
+    def finish_encoder() -> None:
+        """The encoder is final (the last head phase): its int8 ranges and the keyframes, within that budget."""
+        nonlocal keyframes, keyframe_s, encoder_final
+        if "int8" not in state:  # checkpointed: a resumed run keeps it
+            state["int8"] = _int8_record(net.encoder, ts)
+        keyframes, keyframe_s = _build_keyframes(scene, net, ts, cfg, progress)  # not checkpointed: built again
+        encoder_final = True
+
     for phase in range(len(kinds)):
         if phase < state["phase"] or shares[phase] == 0:
             continue
@@ -282,7 +169,8 @@ def _train(scene, model_path, minutes, iterations, supervision, device, resume, 
             saved = None
         budget_s = cfg.minutes * 60 * shares[phase] if cfg.minutes is not None else None
         its = max(1, round(cfg.iterations * shares[phase])) if cfg.iterations is not None else None
-        run_phase(kinds[phase], phase, net, ctx, state, budget_s, its, ckpt, saved, recent, progress)
+        run_phase(kinds[phase], phase, net, ctx, state, budget_s, its, ckpt, saved, recent, progress,
+                  on_final_encoder=finish_encoder)
     meta = {"arch": arch, "sceneloc_version": __version__, "scene": str(Path(scene).resolve()),
             "train_size": [W, H], "K": ts.reference_K().tolist(), "center": center.tolist(), "scale": scale,
             "supervision": ts.supervision,
@@ -296,12 +184,11 @@ def _train(scene, model_path, minutes, iterations, supervision, device, resume, 
                          "inlier_fraction_10px": float(np.mean(recent["inl"])), "device": str(dev), "seed": cfg.seed}}
     if state.get("int8"):  # activation ranges for int8 queries on a CPU (sceneloc/network/int8.py)
         meta["int8"] = state["int8"]
-    if "keyframes" not in ctx:  # no head phase ran last (head_fraction 0)
-        _add_keyframes(ctx, net, progress)
-    keyframes = ctx["keyframes"]
+    if not encoder_final:  # no head phase ran last (head_fraction 0)
+        keyframes, keyframe_s = _build_keyframes(scene, net, ts, cfg, progress)
     if keyframes is not None:
         meta["keyframes"] = {"count": len(keyframes), "points": int(keyframes.offsets[-1]),
-                             "seconds": ctx["keyframe_seconds"], "lift": keyframes.lift}
+                             "seconds": keyframe_s, "lift": keyframes.lift}
     nbytes = save_model(model_path, net.eval(), meta, keyframes=keyframes)
     ckpt.unlink(missing_ok=True)
     return TrainResult(model_path=model_path, iterations=state["step"], seconds=state["elapsed"],
@@ -309,10 +196,14 @@ def _train(scene, model_path, minutes, iterations, supervision, device, resume, 
                        bytes=nbytes, supervision=ts.supervision, phase_steps=list(state["phase_steps"]))
 
 
-def run_phase(kind: str, phase: int, net: SceneCoordNet, ctx: dict, state: dict, budget_s, its, ckpt: Path, saved,
-               recent: dict, progress: bool) -> None:
-    """One phase: ``kind`` "e2e" = end to end on crops, "head" = head only on the feature buffer."""
-    cfg, ts, dev, px = ctx["cfg"], ctx["ts"], ctx["dev"], ctx["px"]
+def run_phase(kind: str, phase: int, net: SceneCoordNet, ctx: PhaseContext, state: dict, budget_s: float | None,
+              its: int | None, ckpt: Path, saved: dict | None, recent: dict, progress: bool,
+              on_final_encoder: Callable[[], None] | None = None) -> None:
+    """One phase: ``kind`` "e2e" = end to end on crops, "head" = head only on the feature buffer.
+
+    ``state`` is the checkpointed progress (:func:`new_state`), updated in place; ``on_final_encoder`` is called
+    once the last phase's buffer is built, when the encoder will not change any more."""
+    cfg, ts, dev, px = ctx.cfg, ctx.ts, ctx.dev, ctx.px
     rng = np.random.default_rng(cfg.seed + 7919 * phase + state["phase_step"])
     if kind == "e2e":
         params, lr0 = list(net.parameters()), cfg.lr
@@ -322,16 +213,13 @@ def run_phase(kind: str, phase: int, net: SceneCoordNet, ctx: dict, state: dict,
         buf = build_buffer(net.encoder, ts, dev, passes=cfg.buffer_passes, seed=cfg.seed, progress=progress,
                            tilt_deg=cfg.tilt_deg,
                            max_seconds=cfg.buffer_max_share * budget_s if budget_s else None)
-        if phase == len(state["phases"]) - 1:  # the encoder is final from here on
-            if "int8" not in state:
-                state["int8"] = _int8_record(net.encoder, ts)
-            if "keyframes" not in ctx:  # not checkpointed: a resumed run builds them again
-                _add_keyframes(ctx, net, progress)
+        if phase == len(state["phases"]) - 1 and on_final_encoder is not None:  # the encoder is final from here on
+            on_final_encoder()
         if state["phase_step"] == 0:  # building the buffer (and calibrating) is part of the budget
             state["elapsed"] += time.monotonic() - t0
             state["phase_elapsed"] += time.monotonic() - t0
         # each cell's geometry once, not per step: at 512 cells a step is small enough for that to count
-        buf_cells = make_cells(buf.frame, buf.uv, buf.target, buf.depth, ctx["tens"], dev)
+        buf_cells = make_cells(buf.frame, buf.uv, buf.target, buf.depth, ctx.tens, dev)
         for prm in net.encoder.parameters():
             prm.requires_grad_(False)
         params, lr0 = list(net.head.parameters()), cfg.head_lr
@@ -366,14 +254,14 @@ def run_phase(kind: str, phase: int, net: SceneCoordNet, ctx: dict, state: dict,
                 with autocast(dev):
                     pred = net(x)
                 xyz = pred.float().permute(0, 2, 3, 1).reshape(-1, 3)[torch.from_numpy(inside).to(dev)]
-                cells = make_cells(frame[inside], uv[inside], target[inside], depth[inside], ctx["tens"], dev)
+                cells = make_cells(frame[inside], uv[inside], target[inside], depth[inside], ctx.tens, dev)
             else:
                 sel = rng.integers(0, len(buf), cfg.head_batch)
                 cells = buf_cells.take(sel)
                 with autocast(dev):
                     out = head_flat(net.head, buf.features[torch.from_numpy(sel)].to(dev).float())  # bf16 store
                 xyz = out.float() * net.scale + net.center.view(1, 3)
-            loss, ang, tau = scene_loss(xyz, cells, ts, ctx["tens"], p, state, cfg, px, ctx["prior_depth"], rng, dev)
+            loss, ang, tau = scene_loss(xyz, cells, p, ctx, state, rng)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
@@ -403,17 +291,17 @@ def run_phase(kind: str, phase: int, net: SceneCoordNet, ctx: dict, state: dict,
         prm.requires_grad_(True)
 
 
-def _add_keyframes(ctx: dict, net: SceneCoordNet, progress: bool) -> None:
-    """``ctx["keyframes"]`` (None where there are none) and ``ctx["keyframe_seconds"]``, from the final encoder.
+def _build_keyframes(scene, net: SceneCoordNet, ts: TrainingSet, cfg: TrainConfig,
+                     progress: bool) -> tuple[Keyframes | None, float]:
+    """(keyframes or None where there are none, seconds), from the final encoder.
 
     Keyframes lift corners with the depth maps only where training may use them (``--supervision none`` or
     ``sfm`` on a scene with depth maps means: do as if there were none); elsewhere they triangulate them."""
-    cfg, ts = ctx["cfg"], ctx["ts"]
     t0 = time.monotonic()
-    ctx["keyframes"] = None if not cfg.keyframes else build_keyframes(
-        ctx["scene"], fuse_conv_bn(net.encoder).eval(), ts.reference_K(), cfg.keyframes, progress,
+    keyframes = None if not cfg.keyframes else build_keyframes(
+        scene, fuse_conv_bn(net.encoder).eval(), ts.reference_K(), cfg.keyframes, progress,
         use_depth=ts.supervision == "depth")
-    ctx["keyframe_seconds"] = round(time.monotonic() - t0, 1)
+    return keyframes, round(time.monotonic() - t0, 1)
 
 
 def _int8_record(encoder: torch.nn.Module, ts: TrainingSet) -> dict | None:

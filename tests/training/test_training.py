@@ -167,13 +167,14 @@ def test_augmented_crops_keep_their_source_pixels(tiny_scene, monkeypatch, tilt_
     also through a perspective (tilt) warp."""
     import cv2
 
+    from sceneloc.training import batches
     from sceneloc.training.sources import load_training_set
 
     ts = load_training_set(tiny_scene, progress=False)
-    monkeypatch.setattr(training, "crop_affine", lambda rng, W, H, crop: _forced_affine(W, H, crop))
-    imgs, frame, uv, target, depth, inside = training.make_batch(ts, np.random.default_rng(1), 2, 64, augment=False)
-    imgs_aug, frame_a, uv_a, *_ = training.make_batch(ts, np.random.default_rng(1), 2, 64, augment=True,
-                                                      tilt_deg=tilt_deg)
+    monkeypatch.setattr(batches, "crop_affine", lambda rng, W, H, crop: _forced_affine(W, H, crop))
+    imgs, frame, uv, target, depth, inside = batches.make_batch(ts, np.random.default_rng(1), 2, 64, augment=False)
+    imgs_aug, frame_a, uv_a, *_ = batches.make_batch(ts, np.random.default_rng(1), 2, 64, augment=True,
+                                                     tilt_deg=tilt_deg)
     if tilt_deg:  # a perspective warp: the source pixels of a row of cells are no longer evenly spaced
         steps = np.diff(uv_a[:8], axis=0)
         assert np.ptp(np.linalg.norm(steps, axis=1)) > 0.05
