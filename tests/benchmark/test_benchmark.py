@@ -175,6 +175,7 @@ def test_nearest_two_matches_opencv_brute_force():
     assert (dist[:50, 0] < 0.5 * dist[:50, 1]).all()  # the perturbed copies pass a ratio test, as they should
 
 
+@pytest.mark.slow
 def test_sift_baseline_localizes_synthetic_frames(sift_scene, tmp_path):
     pytest.importorskip("sceneloc.mapping.build", reason="the map stage (map_images) has not landed")
     from sceneloc.benchmark.sift import SiftBaseline, map_bytes
@@ -211,6 +212,7 @@ def _have_mapping() -> bool:
     return True
 
 
+@pytest.mark.slow
 def test_benchmark_end_to_end(tmp_path):
     out = tmp_path / "run"
     methods = "sceneloc,sift" if _have_mapping() else "sceneloc"
@@ -278,6 +280,7 @@ def test_bad_input_is_one_line_exit_2(tmp_path, tiny_scene, args, needle):
     assert not (tmp_path / "o" / "report.json").exists()
 
 
+@pytest.mark.slow
 def test_benchmark_with_sfm_poses(sift_scene, tmp_path):
     """--poses sfm: the baseline is built from an SfM map (no ground-truth poses), sim3-aligned for scoring."""
     pytest.importorskip("sceneloc.mapping.build", reason="the map stage (map_images) has not landed")

@@ -200,6 +200,7 @@ def test_cli_refine_keyframes_needs_them(tmp_path, kf_scene):
     assert len(r.stderr.strip().splitlines()) == 1
 
 
+@pytest.mark.slow
 def test_trained_model_keeps_keyframes_and_localizes_with_them(tmp_path, kf_scene):
     import json
 

@@ -71,6 +71,7 @@ THRESHOLD = "20"  # px at 640 width: 5 px in these 160x120 images, a model this 
 
 # --- accuracy and output consistency ---------------------------------------------------------------
 
+@pytest.mark.slow
 def test_training_frames_localize_within_20cm(tiny_scene, small_model):
     scene = load_scene(tiny_scene)
     loc = sceneloc.Localizer(small_model, device="cpu", threshold_px=float(THRESHOLD))
@@ -86,6 +87,7 @@ def test_training_frames_localize_within_20cm(tiny_scene, small_model):
     assert np.median(dt) < 0.20 and dt.max() < 0.40, dt  # a coarse model: median within 20 cm
 
 
+@pytest.mark.slow
 def test_output_files_read_back_equal_the_results(tiny_scene, small_model, tmp_path):
     scene = load_scene(tiny_scene)
     train_frames = [str(f.color_path) for f in scene.train[:3]]
@@ -127,6 +129,7 @@ def test_output_files_read_back_equal_the_results(tiny_scene, small_model, tmp_p
     assert n_ok >= 3 and len(lines) == n_ok  # failed images have no txt line
 
 
+@pytest.mark.slow
 def test_terminal_table_and_array_input(tiny_scene, small_model, capsys):
     scene = load_scene(tiny_scene)
     f = scene.train[5]
@@ -140,6 +143,7 @@ def test_terminal_table_and_array_input(tiny_scene, small_model, capsys):
     np.testing.assert_allclose(by_array.cam_from_world, by_path.cam_from_world, atol=1e-9)
 
 
+@pytest.mark.slow
 def test_other_image_sizes_use_scaled_intrinsics(tiny_scene, small_model):
     scene = load_scene(tiny_scene)
     f = scene.train[10]
@@ -190,6 +194,7 @@ def test_untrained_model_gives_failures_not_poses(tiny_scene, tmp_path):
 
 # --- inputs ----------------------------------------------------------------------------------------
 
+@pytest.mark.slow
 def test_int8_queries_stay_close_to_fp32(tiny_scene, small_model, tmp_path):
     """The int8 encoder (calibrated on training views) moves the predicted points far less than the model's
     own error against the depth maps, and localizes the same frames as fp32."""
@@ -228,6 +233,7 @@ def test_int8_queries_stay_close_to_fp32(tiny_scene, small_model, tmp_path):
         assert pose_error(b.cam_from_world, f.cam_from_world)[0] < 0.4
 
 
+@pytest.mark.slow
 def test_int8_needs_a_calibrated_model(tiny_scene, small_model):
     """A model without an int8 record (this one is not made by sceneloc.train) runs fp32 under auto."""
     assert Localizer(small_model, device="cpu").precision == "fp32"
@@ -285,6 +291,7 @@ def _one_error_line(r) -> str:
     return lines[0]
 
 
+@pytest.mark.slow
 def test_unreadable_image(small_model, tmp_path):
     bad = tmp_path / "broken.png"
     bad.write_bytes(b"\x89PNG not really")
@@ -294,6 +301,7 @@ def test_unreadable_image(small_model, tmp_path):
     assert "missing.jpg" in line and "no such image" in line
 
 
+@pytest.mark.slow
 def test_one_bad_image_in_a_batch(tiny_scene, small_model, tmp_path):
     bad = tmp_path / "broken.jpg"
     bad.write_bytes(b"")
@@ -309,6 +317,7 @@ def test_one_bad_image_in_a_batch(tiny_scene, small_model, tmp_path):
     assert res[0]["status"] == res[2]["status"] == "ok"
 
 
+@pytest.mark.slow
 def test_folder_without_images(small_model, tmp_path):
     (tmp_path / "empty").mkdir()
     (tmp_path / "empty" / "notes.txt").write_text("no images here")
@@ -353,6 +362,7 @@ def test_pickle_that_would_run_code_is_refused(tiny_scene, tmp_path, writer):
     assert not marker.exists()
 
 
+@pytest.mark.slow
 def test_intrinsics_that_do_not_fit_the_image(tiny_scene, small_model, tmp_path):
     img = next((tiny_scene / "seq-01").glob("*.color.png"))  # 160x120
     line = _one_error_line(run_cli("localize", small_model, img, "--intrinsics", "525,525,320,240"))
@@ -369,6 +379,7 @@ def test_intrinsics_that_do_not_fit_the_image(tiny_scene, small_model, tmp_path)
 
 # --- export ----------------------------------------------------------------------------------------
 
+@pytest.mark.slow
 def test_export_point_cloud(tiny_scene, small_model, tmp_path):
     import trimesh
 
@@ -390,6 +401,7 @@ def test_export_point_cloud(tiny_scene, small_model, tmp_path):
     assert len(np.unique(cloud.colors[:, :3], axis=0)) > 50
 
 
+@pytest.mark.slow
 def test_export_needs_a_scene(small_model, tmp_path):
     payload = torch.load(small_model, weights_only=True)
     payload["meta"].pop("scene")

@@ -53,6 +53,7 @@ def reprojection_errors(m) -> np.ndarray:
     return np.concatenate(errs)
 
 
+@pytest.mark.slow
 def test_synthetic_sfm_registers_all_and_aligns(lap_scene, tmp_path):
     import pycolmap
 
@@ -94,6 +95,7 @@ def test_synthetic_sfm_registers_all_and_aligns(lap_scene, tmp_path):
     assert load_map(out).meta["options"]["mapper"] == "global"
 
 
+@pytest.mark.slow
 def test_poses_from_keeps_poses_and_triangulates_precisely(short_scene, tmp_path):
     import pycolmap
 
@@ -164,6 +166,7 @@ def test_poses_from_keeps_poses_and_triangulates_precisely(short_scene, tmp_path
         map_images(short_scene, out, poses_from=short_scene, first_octave=2, progress=False)
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not LUND.is_dir(), reason="../shared/data/lund is absent")
 def test_real_photos_register(tmp_path):
     from sceneloc.mapping.build import map_images

@@ -64,6 +64,7 @@ def test_head_only_model_file(tiny_scene, tmp_path, other_encoder):
         load_model(r.model_path, encoder_file=other_encoder)
 
 
+@pytest.mark.slow
 def test_the_encoder_file_decides_the_network_architecture(tiny_scene, tmp_path):
     """An encoder file with a 1x1 last layer and a narrow layer before it gives models with those; files
     without the records mean the 3x3, 256-channel layers they were trained with."""
@@ -90,6 +91,7 @@ def test_the_encoder_file_decides_the_network_architecture(tiny_scene, tmp_path)
     assert encoders.pretrained_encoder()[0].layers[6][0].out_channels == 256
 
 
+@pytest.mark.slow
 def test_pretrained_head_training_reduces_angle_error(tiny_scene, tmp_path):
     from test_training import median_angle_error
 
@@ -119,6 +121,7 @@ def test_fit_batchnorm_matches_the_first_layer_statistics():
     assert not enc.training
 
 
+@pytest.mark.slow
 def test_pretrain_tool_writes_a_loadable_encoder(tmp_path):
     out = tmp_path / "enc.pt"
     r = subprocess.run([sys.executable, str(ROOT / "scripts" / "pretrain_encoder.py"), "--data", str(tmp_path / "data"),

@@ -38,6 +38,7 @@ def untrained(tiny_scene, tmp_path_factory):
     return path
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("supervision", ["depth", "none"])
 def test_training_reduces_angle_error(tiny_scene, tmp_path, untrained, supervision):
     scene = load_scene(tiny_scene)
@@ -124,6 +125,7 @@ def test_head_flat_equals_head_convolutions():
     assert torch.allclose(conv, flat, atol=1e-5)
 
 
+@pytest.mark.slow
 def test_buffer_cells_carry_their_source_pixels(tiny_scene):
     from sceneloc.network.model import SceneCoordNet
     from sceneloc.training.buffer import build_buffer
