@@ -145,9 +145,7 @@ def test_pretrain_tool_writes_a_loadable_encoder(tmp_path):
 
 
 def test_pretraining_correspondences_see_the_same_3d_point(tiny_scene):
-    sys.path.insert(0, str(ROOT / "scripts"))
-    import pretrain_encoder as pe
-
+    from sceneloc.training import pretraining as pe
     from sceneloc.training.sources import load_training_set
 
     ts = load_training_set(tiny_scene, supervision="depth", scale=1.0, progress=False)
