@@ -2,13 +2,14 @@
 and the PNG plots (error curves and top views of the trajectories)."""
 from __future__ import annotations
 
+import json
 import math
 from pathlib import Path
 
 import numpy as np
 
 from sceneloc.benchmark.methods import MethodRun
-from sceneloc.benchmark.metrics import BUCKETS
+from sceneloc.benchmark.metrics import BUCKETS, json_safe
 from sceneloc.benchmark.plots import cumulative_plot, horizontal_axes, top_view, write_png
 from sceneloc.files import write_text_atomic
 from sceneloc.geometry import camera_center, quat_wxyz_from_matrix
@@ -111,3 +112,11 @@ def report_markdown(report: dict) -> str:
     lines += ["", "Environment: " + ", ".join(f"{k} {v}" for k, v in env.items() if v is not None), "",
               "Plots: " + ", ".join(f"[{p}]({p})" for p in report.get("plots", [])), ""]
     return "\n".join(lines)
+
+
+def write_report(out: Path, report: dict) -> dict:
+    """``report.json`` and ``report.md`` (atomically); returns the report as written to the JSON file."""
+    safe = json_safe(report)
+    write_text_atomic(out / "report.json", json.dumps(safe, indent=2) + "\n")
+    write_text_atomic(out / "report.md", report_markdown(report))
+    return safe

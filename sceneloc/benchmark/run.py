@@ -8,7 +8,6 @@ score it against the ground truth. Outputs (see docs/formats/benchmark_report.md
 from __future__ import annotations
 
 import contextlib
-import json
 import shutil
 import time
 from pathlib import Path
@@ -16,10 +15,9 @@ from pathlib import Path
 import torch
 
 from sceneloc.benchmark.methods import MethodRun, SiftBuild, run_sceneloc, run_sift, sfm_map, sift_map_options
-from sceneloc.benchmark.metrics import average, frame_errors, json_safe, summarize
-from sceneloc.benchmark.report import report_markdown, write_method_files, write_plots
+from sceneloc.benchmark.metrics import average, frame_errors, summarize
+from sceneloc.benchmark.report import write_method_files, write_plots, write_report
 from sceneloc.errors import InputError
-from sceneloc.files import write_text_atomic
 from sceneloc.runtime import cpu_threads, environment
 from sceneloc.scenes.sevenscenes import list_scenes, load_scene
 from sceneloc.scenes.synthetic import is_rendered, synth_scene
@@ -184,7 +182,4 @@ def run_benchmark(data: str | Path | None = None, out: str | Path = "runs/benchm
     timings["total"] = time.perf_counter() - t_start
     env["torch_threads"] = torch.get_num_threads()  # as the queries ran (training may have set it)
     env["parallel_build"] = parallel_used
-    safe = json_safe(report)
-    write_text_atomic(out / "report.json", json.dumps(safe, indent=2) + "\n")
-    write_text_atomic(out / "report.md", report_markdown(report))
-    return safe
+    return write_report(out, report)

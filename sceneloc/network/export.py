@@ -9,6 +9,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import trimesh
 
 from sceneloc.errors import InputError
 from sceneloc.files import write_bytes_atomic
@@ -40,8 +41,6 @@ def scene_point_cloud(model, scene, max_frames: int = 100, split: str = "train")
 
 def write_ply(path: Path, xyz_n3: np.ndarray, rgb_n3: np.ndarray) -> None:
     """Binary PLY with per-vertex colour, written via a temporary file and a rename."""
-    import trimesh
-
     path = Path(path)
     colors = np.concatenate([rgb_n3.astype(np.uint8), np.full((len(rgb_n3), 1), 255, np.uint8)], 1)
     data = trimesh.PointCloud(np.asarray(xyz_n3, np.float64), colors=colors).export(file_type="ply")

@@ -23,8 +23,8 @@ FORMAT_VERSION = 1
 
 
 @dataclass
-class ModelFile:
-    """What a model file holds: the network and its plain metadata."""
+class SceneModel:
+    """A loaded model file (:func:`load_model`): the network, its plain metadata and its keyframes."""
 
     net: SceneCoordNet
     meta: dict = field(default_factory=dict)
@@ -81,7 +81,7 @@ def read_model_payload(path: str | Path) -> dict:
     return payload
 
 
-def load_model(path: str | Path, device: str | torch.device = "cpu", encoder_file: str | Path | None = None) -> ModelFile:
+def load_model(path: str | Path, device: str | torch.device = "cpu", encoder_file: str | Path | None = None) -> SceneModel:
     """The model file at ``path``; a head-only file gets the shipped encoder (or ``encoder_file``) back, and is
     refused where that encoder's hash is not the one it was trained with."""
     payload = read_model_payload(path)
@@ -102,7 +102,7 @@ def load_model(path: str | Path, device: str | torch.device = "cpu", encoder_fil
     except (KeyError, RuntimeError, TypeError, ValueError, AttributeError) as e:
         raise InputError(f"{path}: sceneloc model file is damaged or incomplete ({str(e).splitlines()[0][:160]})") from None
     net.eval().to(device).to(memory_format=torch.channels_last)
-    return ModelFile(net=net, meta=meta, keyframes=keyframes)
+    return SceneModel(net=net, meta=meta, keyframes=keyframes)
 
 
 def describe_model(path: str | Path) -> dict:

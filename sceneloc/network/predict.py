@@ -7,7 +7,7 @@ import torch
 
 from sceneloc.network.keyframes import gem
 from sceneloc.network.model import OUTPUT_STRIDE, output_pixel_centers, to_network_input
-from sceneloc.network.model_file import ModelFile
+from sceneloc.network.model_file import SceneModel
 from sceneloc.runtime import autocast
 
 
@@ -22,13 +22,13 @@ def resize_for_network(rgb_hw3: np.ndarray, K: np.ndarray, net_K: np.ndarray) ->
 
 
 @torch.no_grad()
-def predict_coords(model: ModelFile, rgb_hw3: np.ndarray, K: np.ndarray,
+def predict_coords(model: SceneModel, rgb_hw3: np.ndarray, K: np.ndarray,
                    int8: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """Scene coordinates for an image of any size and camera.
 
     The image is resized so that its focal length matches the training camera's (the scale the network
     learned), the network runs, and each output cell is mapped back to pixel coordinates of the given image.
-    ``int8`` runs the encoder in int8 (CPU; :attr:`ModelFile.int8_encoder`), the head in fp32.
+    ``int8`` runs the encoder in int8 (CPU; :attr:`SceneModel.int8_encoder`), the head in fp32.
     Returns (xyz_n3 in world metres, uv_n2 in pixels of the given image) for all output cells.
     """
     xyz, uv, _ = predict_query(model, rgb_hw3, K, int8=int8, descriptor=False)
@@ -36,7 +36,7 @@ def predict_coords(model: ModelFile, rgb_hw3: np.ndarray, K: np.ndarray,
 
 
 @torch.no_grad()
-def predict_query(model: ModelFile, rgb_hw3: np.ndarray, K: np.ndarray, int8: bool = False,
+def predict_query(model: SceneModel, rgb_hw3: np.ndarray, K: np.ndarray, int8: bool = False,
                   descriptor: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
     """:func:`predict_coords` plus the image's global descriptor (GeM of the encoder's features, for
     keyframe retrieval; None with ``descriptor=False``)."""

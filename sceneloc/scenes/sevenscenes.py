@@ -230,3 +230,21 @@ def load_scene(root: Path, K: np.ndarray | None = None) -> Scene:
     return Scene(root=root, K=np.asarray(K, float), width=w, height=h, train=splits["train"], test=splits["test"],
                  depth_K=depth_K, depth_registered=bool(np.allclose(depth_K, K)))
 
+
+def write_frame(folder: Path, idx: int, rgb: np.ndarray, depth: np.ndarray, world_from_cam: np.ndarray) -> None:
+    """One frame in the 7-Scenes layout: colour PNG, depth PNG (uint16 mm, 0 = none; ``depth`` in metres), pose."""
+    stem = folder / f"frame-{idx:06d}"
+    cv2.imwrite(f"{stem}.color.png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+    depth_mm = np.where(depth > 0, np.clip(np.round(depth * 1000), 1, 65534), 0).astype(np.uint16)
+    cv2.imwrite(f"{stem}.depth.png", depth_mm)
+    write_matrix(Path(f"{stem}.pose.txt"), world_from_cam)
+
+
+def write_scene_files(root: Path, train_seqs, test_seqs, K: np.ndarray, depth_K: np.ndarray | None = None) -> None:
+    """The split files (0-based sequence indices: ``seq-01`` is 0) and the intrinsics of a scene folder."""
+    for fname, ids in (("TrainSplit.txt", list(train_seqs)), ("TestSplit.txt", list(test_seqs))):
+        if ids:
+            (root / fname).write_text("".join(f"sequence{s + 1}\n" for s in ids))
+    write_matrix(root / "intrinsics.txt", K)
+    if depth_K is not None:
+        write_matrix(root / "depth_intrinsics.txt", depth_K)

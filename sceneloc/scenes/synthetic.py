@@ -25,7 +25,7 @@ from tqdm import tqdm
 from sceneloc.errors import InputError
 from sceneloc.geometry import intrinsics_matrix, invert_rigid, look_at
 from sceneloc.runtime import cpu_threads
-from sceneloc.scenes.sevenscenes import write_matrix
+from sceneloc.scenes.sevenscenes import write_frame, write_scene_files
 
 GENERATOR_VERSION = 2  # 2: embree queried directly (edge pixels may pick the other face)
 TEXEL_M = 0.004  # texture resolution: about 2 px per texel at 1 m for a 640x480, f=525 camera
@@ -80,6 +80,7 @@ class _EmbreeCaster:
     """An embree scene of a mesh, its vertices shifted to their centre for float32 precision."""
 
     def __init__(self, mesh: trimesh.Trimesh):
+        # embreex is optional (no wheel off x86_64): imported only where the renderer uses it
         from embreex import rtcore_scene
         from embreex.mesh_construction import TriangleMesh
 
@@ -346,13 +347,6 @@ def add_nuisance(rng: np.random.Generator, rgb: np.ndarray, gain: float) -> np.n
 
 # --- writing a scene -------------------------------------------------------------------------------
 
-def write_frame(folder: Path, idx: int, rgb: np.ndarray, depth: np.ndarray, world_from_cam: np.ndarray) -> None:
-    stem = folder / f"frame-{idx:06d}"
-    cv2.imwrite(f"{stem}.color.png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
-    depth_mm = np.where(depth > 0, np.clip(np.round(depth * 1000), 1, 65534), 0).astype(np.uint16)
-    cv2.imwrite(f"{stem}.depth.png", depth_mm)
-    write_matrix(Path(f"{stem}.pose.txt"), world_from_cam)
-
 
 _WORKER_ROOM: dict = {}
 
@@ -444,11 +438,7 @@ def synth_scene(out: str | Path, frames: int = 300, train_seqs: int = 2, test_se
             write_frame(tmp / f"seq-{s + 1:02d}", i, rgb, depth, seq_poses[s][i])
             bar.update()
         bar.close()
-        for fname, ids in (("TrainSplit.txt", range(train_seqs)), ("TestSplit.txt", range(train_seqs, seqs))):
-            if len(ids):
-                (tmp / fname).write_text("".join(f"sequence{s + 1}\n" for s in ids))
-        write_matrix(tmp / "intrinsics.txt", K)
-        write_matrix(tmp / "depth_intrinsics.txt", K)
+        write_scene_files(tmp, range(train_seqs), range(train_seqs, seqs), K, depth_K=K)
         meta = {"generator": "sceneloc.scenes.synthetic", "version": GENERATOR_VERSION, "seed": seed, "frames_per_sequence": frames,
                 "train_sequences": train_seqs, "test_sequences": test_seqs, "width": width, "height": height,
                 "nuisance": nuisance, "room_extent_m": room.extent.round(4).tolist()}
