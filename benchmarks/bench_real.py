@@ -8,6 +8,9 @@
 4. Each encoder trains for ``--minutes`` on the training map (SfM points as targets, tracks for the
    multi-view loss); sceneloc (with its keyframes, triangulated from the training poses, and with the network
    alone) and the SIFT baseline localize the test images (undistorted, reference K).
+5. The raw test photos, as a user has them (``--raw``): sceneloc through the training map's lens (the model
+   file's camera, ``--camera auto``) and as pinhole photos (``--camera none``: EXIF focal, else the training
+   camera), and the SIFT baseline on the photos undistorted through the same map camera.
 
 SfM has no metric scale, so translation errors are given relative to the spread of the training cameras
 (the RMS distance of their centres to their mean); rotation errors are in degrees. Writes the result JSON
@@ -29,9 +32,10 @@ import pycolmap
 from sceneloc.benchmark.metrics import frame_errors
 from sceneloc.benchmark.sift import SiftBaseline
 from sceneloc.geometry import camera_center
+from sceneloc.localization.lens import camera_for_size, map_cameras
 from sceneloc.localization.localizer import Localizer
 from sceneloc.mapping.build import map_images
-from sceneloc.mapping.map_folder import load_map
+from sceneloc.mapping.map_folder import load_map, map_lenses
 from sceneloc.scenes.sevenscenes import read_color
 from sceneloc.training.trainer import train
 
@@ -72,6 +76,7 @@ def main() -> None:
     ap.add_argument("--encoder", nargs="+", default=["finetune", "scratch"])
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--out", default="runs/bench_real")
+    ap.add_argument("--raw", action="store_true", help="also localize the raw test photos (step 5)")
     common.add_results_argument(ap)
     args = ap.parse_args()
     out = Path(args.out)
@@ -118,6 +123,14 @@ def main() -> None:
                                        ", keyframes" if loc.refine == "keyframes" else "")
             rows[key] = {"iterations": r.iterations, **score(poses)}
             print(key, rows[key], flush=True)
+        if args.raw:
+            for lens in ("auto", "none"):  # the raw photo through the map's lens, or as a pinhole photo
+                loc = Localizer(model, device="cpu", lens=lens)
+                results = [loc.localize(Path(args.images, n)) for n, _ in queries]
+                key = f"sceneloc {enc}, raw photos, " + ("through the map's lens" if lens == "auto" else "no lens")
+                rows[key] = {"iterations": r.iterations, "intrinsics": sorted({x.intrinsics_source for x in results}),
+                             **score([x.cam_from_world for x in results])}
+                print(key, rows[key], flush=True)
     sift = SiftBaseline(out / "map_train")
     poses = []
     for _, im in queries:
@@ -125,6 +138,16 @@ def main() -> None:
         poses.append(res.cam_from_world if res.status == "ok" else None)
     rows["sift"] = score(poses)
     print("sift", rows["sift"], flush=True)
+    if args.raw:  # the raw photos through the training map's camera, as sceneloc's --camera auto sees them
+        lenses = map_cameras({"cameras": map_lenses(part)})
+        poses = []
+        for n, _ in queries:
+            rgb = read_color(Path(args.images, n))
+            cam = camera_for_size(lenses, rgb.shape[1], rgb.shape[0])
+            res = sift.localize(cam.undistort(rgb), cam.K) if cam is not None else None
+            poses.append(res.cam_from_world if res is not None and res.status == "ok" else None)
+        rows["sift, raw photos, through the map's lens"] = score(poses)
+        print("sift raw", rows["sift, raw photos, through the map's lens"], flush=True)
     path = common.write_results(common.results_path("bench_real", args.results), {
         "images": args.images, "train": train_names, "test": [n for n, _ in queries], "minutes": args.minutes,
         "threads": args.threads, "camera_spread": spread, "alignment_rms_rel": alignment_rms / spread, "rows": rows})

@@ -16,7 +16,8 @@ from pathlib import Path
 import numpy as np
 
 from sceneloc.geometry import intrinsics_matrix, invert_rigid
-from sceneloc.scenes.synthetic import make_room, make_trajectory, render, write_frame
+from sceneloc.scenes.sevenscenes import write_frame
+from sceneloc.scenes.synthetic import make_room, make_trajectory, render
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # benchmarks/, for common.py, however the script is started
 import common  # noqa: E402

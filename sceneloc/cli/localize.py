@@ -12,6 +12,7 @@ from tqdm import tqdm
 from sceneloc.cli.common import add_device_argument
 from sceneloc.errors import InputError
 from sceneloc.files import write_text_atomic
+from sceneloc.localization.lens import LENS_MODES
 from sceneloc.localization.localizer import (
     DEFAULT_MIN_INLIER_RATIO,
     DEFAULT_THRESHOLD_PX,
@@ -34,8 +35,15 @@ def add_parser(sub) -> None:
                         "(test split)")
     cam = p.add_mutually_exclusive_group()
     cam.add_argument("--focal", type=float, help="focal length in pixels of the given images (principal point at "
-                                                 "the centre); default: scene intrinsics, EXIF, or the model's camera")
-    cam.add_argument("--intrinsics", metavar="FX,FY,CX,CY", help="intrinsics in pixels of the given images")
+                                                 "the centre); default: the map's camera, scene intrinsics, EXIF, or the "
+                                                 "model's camera")
+    cam.add_argument("--intrinsics", metavar="FX,FY,CX,CY[,K1,K2,P1,P2[,K3]]",
+                     help="intrinsics in pixels of the given images, optionally with OpenCV's distortion "
+                          "coefficients (the images are then undistorted by OpenCV)")
+    p.add_argument("--camera", choices=LENS_MODES, default="auto",
+                   help="the lens of the map the model was trained on: auto = undistort images of the map camera's "
+                        "size (without --focal/--intrinsics) as the training images were; map = require it; "
+                        "none = take every image as a pinhole image")
     p.add_argument("--out", help="output file (written atomically); without it a table is printed")
     p.add_argument("--format", choices=["json", "txt"], help="output format (default: from --out's suffix, else json)")
     p.add_argument("--threshold", type=float, default=DEFAULT_THRESHOLD_PX,
@@ -66,14 +74,15 @@ def run(args) -> int:
         raise InputError(f"--focal {args.focal:g}: must be a positive number of pixels")
     if not (math.isfinite(args.threshold) and args.threshold > 0):
         raise InputError(f"--threshold {args.threshold:g}: must be a positive number of pixels")
-    camera = CameraOption(focal=args.focal, K=parse_intrinsics(args.intrinsics) if args.intrinsics else None)
+    K, dist = parse_intrinsics(args.intrinsics) if args.intrinsics else (None, None)
+    camera = CameraOption(focal=args.focal, K=K, dist=dist)
     fmt = args.format or ("txt" if args.out and args.out.lower().endswith(".txt") else "json")
     queries = gather_queries(args.images)
     if not 0 <= args.min_inlier_ratio < 1:
         raise InputError(f"--min-inlier-ratio {args.min_inlier_ratio:g}: must be in [0, 1)")
     loc = Localizer(args.model, device=args.device, threshold_px=args.threshold, iterations=args.iterations,
                     min_inlier_ratio=args.min_inlier_ratio, camera=camera, precision=args.precision,
-                    refine=args.refine)
+                    refine=args.refine, lens=args.camera)
     results = []
     show = len(queries) > 1 and sys.stderr.isatty()
     for q in tqdm(queries, desc="localize", unit="img", disable=not show):

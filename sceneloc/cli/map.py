@@ -6,14 +6,15 @@ import argparse
 from sceneloc.mapping.build import map_images
 
 
-def _intrinsics_arg(text: str) -> tuple[float, float, float, float]:
+def _intrinsics_arg(text: str) -> tuple[float, ...]:
     try:
         vals = tuple(float(v) for v in text.split(","))
     except ValueError:
         vals = ()
-    if len(vals) != 4 or vals[0] <= 0 or vals[1] <= 0:
-        raise argparse.ArgumentTypeError(f"expected fx,fy,cx,cy with positive focal lengths, got {text!r}")
-    return vals  # type: ignore[return-value]
+    if len(vals) not in (4, 8, 9) or vals[0] <= 0 or vals[1] <= 0:
+        raise argparse.ArgumentTypeError(f"expected fx,fy,cx,cy[,k1,k2,p1,p2[,k3]] with positive focal lengths, "
+                                         f"got {text!r}")
+    return vals
 
 
 def add_parser(sub) -> None:
@@ -27,7 +28,8 @@ def add_parser(sub) -> None:
                    help="COLMAP camera model (default SIMPLE_RADIAL; PINHOLE when intrinsics are known)")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--focal", type=float, default=None, help="focal length prior in pixels (refined)")
-    g.add_argument("--intrinsics", type=_intrinsics_arg, default=None, help="fx,fy,cx,cy in pixels (kept fixed)")
+    g.add_argument("--intrinsics", type=_intrinsics_arg, default=None, help="fx,fy,cx,cy in pixels, optionally with OpenCV's distortion coefficients k1,k2,p1,p2[,k3] "
+                        "(camera model OPENCV or FULL_OPENCV; kept fixed)")
     p.add_argument("--single-camera", dest="single_camera", action="store_true", default=True,
                    help="all images share one camera")
     p.add_argument("--per-image-camera", dest="single_camera", action="store_false", default=argparse.SUPPRESS,

@@ -20,6 +20,7 @@ from sceneloc.errors import InputError
 from sceneloc.geometry import camera_center, invert_rigid, quat_wxyz_from_matrix
 from sceneloc.localization import pnp
 from sceneloc.localization.keyframes import confident, refine_pose
+from sceneloc.localization.lens import LENS_MODES, map_cameras
 from sceneloc.localization.pnp import ROBUST_SCALE, PnPResult, inlier_spread, refine_lm, refine_robust, solve_pose
 from sceneloc.localization.queries import CameraOption, Query, prepare_query
 from sceneloc.network import int8
@@ -60,7 +61,7 @@ class LocalizationResult:
     width: int = 0
     height: int = 0
     K: np.ndarray | None = None  # intrinsics used, in pixels of the given image
-    intrinsics_source: str = ""  # "cli", "scene", "exif" or "model"
+    intrinsics_source: str = ""  # "given", "cli", "map", "scene", "exif" or "model"
     inliers: int = 0
     points: int = 0  # correspondences (network output cells)
     reprojection_error_px: float = float("nan")  # median over inliers, pixels of the given image
@@ -73,6 +74,7 @@ class LocalizationResult:
     keyframe_mode: str = ""  # "prior" (keyframes near the network's pose) or "retrieval" (most similar ones)
     time_ms_keyframes: float = 0.0
     bad_input: bool = False  # failed because of the input (unreadable file, unusable intrinsics)
+    lens: dict | None = None  # the lens the photo was undistorted with (then width, height, K are the undistorted's)
 
     @property
     def ok(self) -> bool:
@@ -104,6 +106,7 @@ class LocalizationResult:
              "intrinsics": None if self.K is None else {
                  "fx": float(self.K[0, 0]), "fy": float(self.K[1, 1]), "cx": float(self.K[0, 2]),
                  "cy": float(self.K[1, 2]), "source": self.intrinsics_source},
+             "lens": self.lens,
              "time_ms": round(self.time_ms, 3), "time_ms_network": round(self.time_ms_network, 3),
              "time_ms_ransac": round(self.time_ms_ransac, 3),
              "refinement": self.refinement or None, "keyframe_mode": self.keyframe_mode or None,
@@ -123,18 +126,25 @@ class Localizer:
     (:mod:`sceneloc.network.int8`), else in fp32; "int8" requires it; "fp32" never uses it. The chosen one is
     ``self.precision``. ``refine`` "auto" refines each pose with ORB matches against the model's keyframes
     (:mod:`sceneloc.localization.keyframes`) where it has them; "keyframes" requires them; "none" keeps the network's pose.
-    The chosen one is ``self.refine``.
+    The chosen one is ``self.refine``. ``lens`` "auto" undistorts a photo from the map's camera (the model
+    file's ``cameras``: same image size, no intrinsics from the caller or the command line) as the training
+    images were undistorted; "map" requires such a camera; "none" takes every photo as a pinhole image
+    (:mod:`sceneloc.localization.lens`).
     """
 
     def __init__(self, model_path: str | Path, device: str = "auto", threshold_px: float = DEFAULT_THRESHOLD_PX,
                  iterations: int | None = None, min_inliers: int | None = None,
                  min_inlier_ratio: float = DEFAULT_MIN_INLIER_RATIO, camera: CameraOption | None = None,
-                 precision: str = "auto", refine: str = "auto"):
+                 precision: str = "auto", refine: str = "auto", lens: str = "auto"):
         self.device = pick_device(device)
         self.model_path = Path(model_path)
         self.model = load_model(model_path, self.device)
         self.precision = _pick_precision(precision, self.model, self.device, self.model_path)
         self.refine = _pick_refinement(refine, self.model, self.model_path)
+        if lens not in LENS_MODES:
+            raise InputError(f"camera {lens!r}: must be one of {', '.join(LENS_MODES)}")
+        self.lens = lens
+        self.map_cameras = map_cameras(self.model.meta)
         self._orb = None
         self.threshold_px = float(threshold_px)
         self.iterations = iterations or pnp.DEFAULT_ITERATIONS
@@ -151,12 +161,14 @@ class Localizer:
         t0 = time.perf_counter()
         try:
             q = prepare_query(image, self.camera, self.model.K, self.model.train_size, K=K, name=name, query=query,
-                              cache=self._scene_cache)
+                              cache=self._scene_cache, cameras=self.map_cameras, lens=self.lens)
         except InputError as e:
             name = name or ("<array>" if isinstance(image, np.ndarray) else str(image))
             return LocalizationResult(name, "failed", str(e), time_ms=1000 * (time.perf_counter() - t0), bad_input=True)
         with one_blas_thread():  # numpy's idle BLAS threads would spin on the cores torch needs
-            return self._solve(q.rgb, q.K, q.intrinsics_source, q.name, t0)
+            res = self._solve(q.rgb, q.K, q.intrinsics_source, q.name, t0)
+        res.lens = q.lens
+        return res
 
     def _solve(self, rgb: np.ndarray, K: np.ndarray, source: str, name: str, t0: float) -> LocalizationResult:
         h, w = rgb.shape[:2]

@@ -1,8 +1,10 @@
 """Where a query image's camera comes from, and which files are queries.
 
-Intrinsics for a photo: the command line, else its 7-Scenes scene, else EXIF, else the model's training
-camera (``sceneloc.localization.localizer.Localizer.intrinsics`` picks among them). Queries: image files, folders and
-7-Scenes scenes expanded to a list of images, each with its scene's camera where it has one.
+Camera for a photo (:func:`prepare_query`): the command line (with OpenCV distortion coefficients, if given),
+else the map's camera where the photo has its size (undistorted as the training images were:
+:mod:`sceneloc.localization.lens`), else its 7-Scenes scene, else EXIF, else the model's training camera.
+Queries: image files, folders and 7-Scenes scenes expanded to a list of images, each with its scene's camera
+where it has one.
 """
 from __future__ import annotations
 
@@ -17,6 +19,7 @@ import numpy as np
 
 from sceneloc.errors import InputError
 from sceneloc.geometry import intrinsics_matrix, scale_intrinsics
+from sceneloc.localization.lens import MapCamera, camera_for_size, lens_record, undistort_opencv
 from sceneloc.scenes.sevenscenes import IMAGE_SUFFIXES, is_scene_folder, load_scene
 
 _COLOR_RE = re.compile(r"\.color\.(png|jpe?g)$", re.IGNORECASE)
@@ -26,10 +29,12 @@ _COLOR_RE = re.compile(r"\.color\.(png|jpe?g)$", re.IGNORECASE)
 
 @dataclass
 class CameraOption:
-    """Intrinsics from the command line: a focal length (principal point at the centre) or a full K."""
+    """Intrinsics from the command line: a focal length (principal point at the centre) or a full K, and
+    optionally OpenCV distortion coefficients (k1, k2, p1, p2[, k3]) that go with K."""
 
     focal: float | None = None
     K: np.ndarray | None = None
+    dist: np.ndarray | None = None
 
     def for_image(self, width: int, height: int) -> np.ndarray | None:
         if self.K is not None:
@@ -39,15 +44,20 @@ class CameraOption:
         return None
 
 
-def parse_intrinsics(text: str) -> np.ndarray:
-    """``fx,fy,cx,cy`` -> 3x3 K."""
+def parse_intrinsics(text: str) -> tuple[np.ndarray, np.ndarray | None]:
+    """``fx,fy,cx,cy[,k1,k2,p1,p2[,k3]]`` -> (3x3 K, OpenCV distortion coefficients or None)."""
     try:
-        fx, fy, cx, cy = (float(v) for v in text.split(","))
+        values = [float(v) for v in text.split(",")]
     except ValueError:
-        raise InputError(f"--intrinsics {text!r}: expected four numbers fx,fy,cx,cy") from None
-    if not all(math.isfinite(v) for v in (fx, fy, cx, cy)) or fx <= 0 or fy <= 0:
+        values = []
+    if len(values) not in (4, 8, 9):
+        raise InputError(f"--intrinsics {text!r}: expected fx,fy,cx,cy, optionally followed by OpenCV's "
+                         "distortion coefficients k1,k2,p1,p2[,k3]")
+    fx, fy, cx, cy = values[:4]
+    if not all(math.isfinite(v) for v in values) or fx <= 0 or fy <= 0:
         raise InputError(f"--intrinsics {text!r}: focal lengths must be positive and all values finite")
-    return intrinsics_matrix(fx, fy, cx, cy)
+    dist = np.array(values[4:], np.float64) if len(values) > 4 and any(values[4:]) else None
+    return intrinsics_matrix(fx, fy, cx, cy), dist
 
 
 def check_intrinsics(K: np.ndarray, width: int, height: int, what: str) -> None:
@@ -205,19 +215,26 @@ class PreparedQuery:
     """An image ready for the network: its name, RGB pixels, intrinsics and where they came from."""
 
     name: str
-    rgb: np.ndarray  # (h, w, 3) uint8
+    rgb: np.ndarray  # (h, w, 3) uint8, undistorted where ``lens`` says so
     K: np.ndarray  # in pixels of ``rgb``
-    intrinsics_source: str  # "given", "cli", "scene", "exif" or "model"
+    intrinsics_source: str  # "given", "cli", "map", "scene", "exif" or "model"
+    width: int = 0  # of the photo as read (``rgb`` may differ after undistortion)
+    height: int = 0
+    lens: dict | None = None  # the lens the photo was undistorted with (lens.lens_record); None: as read
 
 
 def prepare_query(image: str | Path | np.ndarray, camera: CameraOption, model_K: np.ndarray,
                   model_size: tuple[int, int], K: np.ndarray | None = None, name: str | None = None,
-                  query: Query | None = None, cache: dict | None = None) -> PreparedQuery:
+                  query: Query | None = None, cache: dict | None = None, cameras: list[MapCamera] = (),
+                  lens: str = "auto") -> PreparedQuery:
     """The one step from an image (a path or an RGB uint8 array) to pixels and checked intrinsics.
 
-    Intrinsics, first found first: ``K`` from the caller, the command line (``camera``), the image's 7-Scenes
-    scene, EXIF, else the training camera (``model_K`` at ``model_size``) where the aspect ratio allows. A
-    scene's calibration comes before EXIF: EXIF gives the nominal lens focal length only. InputError on bad input.
+    Intrinsics, first found first: ``K`` from the caller, the command line (``camera``; with distortion
+    coefficients the photo is undistorted by OpenCV), the map's camera (``cameras``, from the model file) where
+    the photo has its size and ``lens`` is "auto" or "map" (the photo is then undistorted as the training images
+    were; "map" requires such a camera, "none" never uses one), the image's 7-Scenes scene, EXIF, else the
+    training camera (``model_K`` at ``model_size``) where the aspect ratio allows. The map's and a scene's
+    calibration come before EXIF: EXIF gives the nominal lens focal length only. InputError on bad input.
     """
     if name is None:
         name = "<array>" if isinstance(image, np.ndarray) else str(image)
@@ -233,9 +250,24 @@ def prepare_query(image: str | Path | np.ndarray, camera: CameraOption, model_K:
         if K.shape != (3, 3):
             raise InputError(f"{name}: K must be a 3x3 matrix, got shape {K.shape}")
         check_intrinsics(K, w, h, f"{name}: intrinsics (given)")
-        return PreparedQuery(name, rgb, K, "given")
+        return PreparedQuery(name, rgb, K, "given", w, h)
+    cli_K = camera.for_image(w, h)
+    if cli_K is None and lens != "none":
+        cam = camera_for_size(list(cameras), w, h)
+        if cam is None and lens == "map":
+            sizes = ", ".join(f"{c.width}x{c.height}" for c in cameras) or "none (not trained on a map folder)"
+            raise InputError(f"{name}: --camera map: the {w}x{h} image has no camera of the map (its cameras: "
+                             f"{sizes}); use --camera auto or none")
+        if cam is not None and (cam.distorted or lens == "map"):
+            record = lens_record(cam.model, cam.params, w, h, cam.undistorted_size) if cam.distorted else None
+            rgb = cam.undistort(rgb)
+            check_intrinsics(cam.K, *cam.undistorted_size, f"{name}: intrinsics (map)")
+            return PreparedQuery(name, rgb, cam.K, "map", w, h, record)
     K, source = _intrinsics(camera, model_K, model_size, query, w, h, exif_focal, name)
-    return PreparedQuery(name, rgb, K, source)
+    if source == "cli" and camera.dist is not None:
+        rgb = undistort_opencv(rgb, K, camera.dist)
+        return PreparedQuery(name, rgb, K, source, w, h, lens_record("OPENCV", camera.dist, w, h, (w, h)))
+    return PreparedQuery(name, rgb, K, source, w, h)
 
 
 def _intrinsics(camera: CameraOption, model_K: np.ndarray, model_size: tuple[int, int], query: Query | None,

@@ -46,7 +46,7 @@ class MapResult:
 # --- API -----------------------------------------------------------------------------------------
 
 def map_images(images: str | Path, out: str | Path, *, camera_model: str | None = None, focal: float | None = None,
-               intrinsics: tuple[float, float, float, float] | None = None, single_camera: bool = True,
+               intrinsics: tuple[float, ...] | None = None, single_camera: bool = True,
                matcher: str = "auto", max_image_size: int = 1600, max_features: int = 8192, first_octave: int = -1,
                mapper: str = "incremental", align_to: str | Path | None = None, poses_from: str | Path | None = None,
                pose_neighbours: int = 15, min_registered: float = 0.8, progress: bool = True,
@@ -95,7 +95,7 @@ def _map_images(images, out, camera_model, focal, intrinsics, single_camera, mat
     if K_known is not None:
         intrinsics = (K_known[0, 0], K_known[1, 1], K_known[0, 2], K_known[1, 2])
     fixed = intrinsics is not None
-    camera_model = sfm.check_camera_model(camera_model or ("PINHOLE" if fixed else "SIMPLE_RADIAL"))
+    camera_model = sfm.check_camera_model(camera_model or sfm.default_camera_model(intrinsics))
     sfm.check_images(image_list, single_camera, fixed or focal is not None)
     n = len(image_list.names)
     known = None

@@ -31,6 +31,8 @@ class MapImage:
     cam_from_world: np.ndarray | None
     keypoints_xy: np.ndarray  # (n, 2) COLMAP pixel convention, observing ``point_ids``
     point_ids: np.ndarray  # (n,)
+    # the photo's lens before undistortion: {"model", "width", "height", "params"} (COLMAP); None in older maps
+    source_camera: dict | None = None
 
 
 @dataclass
@@ -69,7 +71,8 @@ def load_map(out: str | Path) -> MapData:
             K=np.array([[c["fx"], 0, c["cx"]], [0, c["fy"], c["cy"]], [0, 0, 1]], float),
             width=c["width"], height=c["height"],
             cam_from_world=np.array(im["cam_from_world"], float) if im["cam_from_world"] is not None else None,
-            keypoints_xy=np.array(obs["xy"], float).reshape(-1, 2), point_ids=np.array(obs["point_id"], np.int64)))
+            keypoints_xy=np.array(obs["xy"], float).reshape(-1, 2), point_ids=np.array(obs["point_id"], np.int64),
+            source_camera=im.get("source_camera")))
     pts = doc["points"]
     return MapData(root=path.parent, images=images, point_ids=np.array(pts["point_id"], np.int64),
                    xyz=np.array(pts["xyz"], float).reshape(-1, 3), point_errors=np.array(pts["error"], float),
@@ -103,12 +106,15 @@ def map_document(rec, train_rec, image_list, undist_dir: Path | None, db_path: P
         im = by_name.get(name)
         registered = im is not None and im.has_pose
         cam = train_rec.cameras[im.camera_id] if registered else _camera_of(rec, db_path, name)
+        src = _camera_of(rec, db_path, name)  # the lens as estimated, before undistortion
         K = cam.calibration_matrix()
         entry = {"name": name, "path": str((undist_dir / "images" / name if registered and undist_dir else
                                              image_list.root / name).resolve()),
                  "source_path": str((image_list.root / name).resolve()), "registered": registered,
                  "camera": {"model": cam.model_name, "width": cam.width, "height": cam.height, "fx": K[0, 0],
                             "fy": K[1, 1], "cx": K[0, 2], "cy": K[1, 2], "params": np.asarray(cam.params).tolist()},
+                 "source_camera": {"model": src.model_name, "width": src.width, "height": src.height,
+                                   "params": np.asarray(src.params).tolist()},
                  "cam_from_world": None, "quat_wxyz": None, "t": None, "observations": None}
         if registered:
             T = from_rigid3d(im.cam_from_world())
@@ -163,3 +169,21 @@ def read_json(path: Path):
 
 def write_json(path: Path, obj) -> None:
     write_text_atomic(path, json.dumps(obj, separators=(",", ":")))
+
+
+def map_lenses(m: MapData) -> list[dict]:
+    """The distinct cameras of a map's registered images: each lens (COLMAP model, size, parameters as SfM
+    estimated them), the undistorted pinhole camera the trainer saw for it, and how many images it took."""
+    out: dict[tuple, dict] = {}
+    for im in m.images:
+        src = im.source_camera
+        if not im.registered or src is None:
+            continue
+        key = (src["model"], src["width"], src["height"], tuple(round(float(v), 9) for v in src["params"]))
+        if key not in out:
+            out[key] = {"model": src["model"], "width": int(src["width"]), "height": int(src["height"]),
+                        "params": [float(v) for v in src["params"]], "images": 0,
+                        "undistorted": {"width": im.width, "height": im.height, "fx": float(im.K[0, 0]),
+                                        "fy": float(im.K[1, 1]), "cx": float(im.K[0, 2]), "cy": float(im.K[1, 2])}}
+        out[key]["images"] += 1
+    return sorted(out.values(), key=lambda c: -c["images"])

@@ -109,9 +109,18 @@ def check_images(images: ImageList, single_camera: bool, fixed_intrinsics: bool)
 
 # --- cameras -------------------------------------------------------------------------------------
 
+def default_camera_model(intrinsics: tuple[float, ...] | None) -> str:
+    """SIMPLE_RADIAL to be estimated; with fixed intrinsics PINHOLE, or OPENCV / FULL_OPENCV where OpenCV's
+    distortion coefficients (k1, k2, p1, p2[, k3]) come with them."""
+    if intrinsics is None:
+        return "SIMPLE_RADIAL"
+    return {4: "PINHOLE", 8: "OPENCV", 9: "FULL_OPENCV"}[len(intrinsics)]
+
+
 def camera_params(model: str, size: tuple[int, int], focal: float | None,
-                  intrinsics: tuple[float, float, float, float] | None) -> str:
-    """COLMAP's parameter string for ``model`` with a known focal or full pinhole intrinsics ('' = unknown)."""
+                  intrinsics: tuple[float, ...] | None) -> str:
+    """COLMAP's parameter string for ``model`` with a known focal or full intrinsics, with OpenCV's distortion
+    coefficients after fx, fy, cx, cy where given ('' = unknown)."""
     if focal is None and intrinsics is None:
         return ""
     w, h = size
@@ -120,7 +129,7 @@ def camera_params(model: str, size: tuple[int, int], focal: float | None,
     except Exception as e:  # noqa: BLE001 - pycolmap raises plain exceptions for unknown models
         raise InputError(f"--camera-model {model}: not a COLMAP camera model ({e})") from None
     if intrinsics is not None:
-        fx, fy, cx, cy = intrinsics
+        fx, fy, cx, cy = intrinsics[:4]
         if len(cam.focal_length_idxs()) == 1:
             if abs(fx - fy) > 1e-6 * max(fx, fy):
                 raise InputError(f"--intrinsics: fx={fx} differs from fy={fy}, but {model} has one focal length "
@@ -129,6 +138,17 @@ def camera_params(model: str, size: tuple[int, int], focal: float | None,
         else:
             cam.focal_length_x, cam.focal_length_y = fx, fy
         cam.principal_point_x, cam.principal_point_y = cx, cy
+        dist = list(intrinsics[4:])
+        if dist:
+            want = {"OPENCV": 4, "FULL_OPENCV": 8}.get(model)
+            if want is None:
+                raise InputError(f"--intrinsics with distortion coefficients needs --camera-model OPENCV or "
+                                 f"FULL_OPENCV, not {model}")
+            params = np.asarray(cam.params, float)
+            params[4:4 + len(dist)] = dist[:want] if model == "OPENCV" else dist + [0.0] * (want - len(dist))
+            if model == "OPENCV" and len(dist) > 4 and dist[4]:
+                raise InputError("--intrinsics: k3 needs --camera-model FULL_OPENCV")
+            cam.params = params
     return cam.params_to_string()
 
 

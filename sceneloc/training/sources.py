@@ -11,7 +11,7 @@ from tqdm import tqdm
 
 from sceneloc.errors import InputError
 from sceneloc.geometry import scale_intrinsics
-from sceneloc.mapping.map_folder import load_map
+from sceneloc.mapping.map_folder import load_map, map_lenses
 from sceneloc.scenes.sevenscenes import is_scene_folder, load_scene, read_color
 from sceneloc.training.trainset import SPARSE_CELL, TrainingSet, gray, resize, training_size
 
@@ -77,7 +77,7 @@ def from_map_folder(root: Path, supervision: str = "auto", scale: float | None =
     return TrainingSet(images=[g for g, _ in loaded], Ks=Ks,
                        cam_from_world=np.stack([m.images[i].cam_from_world for i in regs]),
                        names=[m.images[i].name for i in regs], supervision=supervision,
-                       sparse_xyz=sparse_xyz, sparse_id=sparse_id, tracks=tracks)
+                       sparse_xyz=sparse_xyz, sparse_id=sparse_id, tracks=tracks, cameras=map_lenses(m))
 
 
 def from_scene(root: Path, supervision: str = "auto", scale: float | None = 1.0, target_width: int = 320,

@@ -28,6 +28,9 @@ class TrainingSet:
     sparse_xyz: np.ndarray | None = None  # (N, H/4, W/4, 3) float32, NaN where no point
     sparse_id: np.ndarray | None = None  # (N, H/4, W/4) int32 row of the point (tracks), -1 where none
     tracks: dict = field(default_factory=dict)  # ptr, frame, uv (CSR over point ids)
+    # a map folder's lenses (mapping.map_folder.map_lenses): recorded in the model file, so that queries from
+    # those cameras are undistorted as these views were
+    cameras: list[dict] = field(default_factory=list)
 
     @property
     def centers(self) -> np.ndarray:
