@@ -239,7 +239,7 @@ class SiftBaseline:
 
     def localize(self, image: np.ndarray, K: np.ndarray) -> SiftResult:
         """Pose of one RGB (or grayscale) uint8 image with intrinsics K (pixel centres at +0.5, as COLMAP)."""
-        # as for sceneloc's queries (sceneloc/runtime.py): 106 against 118 ms a query, 60 frames alternating
+        # as for sceneloc's queries (sceneloc/runtime.py): faster with BLAS on one thread (docs/method.md, "Figures behind the code")
         with one_blas_thread():
             return self._localize(image, K)
 

@@ -57,7 +57,7 @@ def _matches(kf: Keyframes, ids, uv_n2: np.ndarray, des: np.ndarray, K: np.ndarr
             p32 = np.where(z[:, None] > 0, proj, -1e6).astype(np.float32)
             # squared distances |q|^2 + |p|^2 - 2 q.p as one product of augmented rows, so that the only
             # query-by-point temporaries are its result and the mask: inside a query each fresh 4 MB array cost
-            # more than its arithmetic (likely page faults), and summing then subtracting took 3.5 ms a keyframe
+            # more than its arithmetic (likely page faults) (docs/method.md, "Figures behind the code")
             d2 = np.c_[q32, (q32 * q32).sum(1), np.ones(len(q32), np.float32)] @ \
                 np.c_[-2 * p32, np.ones(len(p32), np.float32), (p32 * p32).sum(1)].T
             mask = (d2 < gate_px * gate_px).view(np.uint8)
@@ -69,11 +69,9 @@ def _matches(kf: Keyframes, ids, uv_n2: np.ndarray, des: np.ndarray, K: np.ndarr
 
 
 def _solve(uv, xyz, K, width, iterations, min_inliers):
-    # OpenCV's USAC (P3P samples, MSAC), LM, then pycolmap's Cauchy polish (as for the network's cells). Same model
-    # as above, 3 keyframes near the pose: median 0.087 cm without the polish, 0.067 cm with it, for about 5 ms
-    # more. USAC rather than EPnP RANSAC: 3-point samples need a quarter of the iterations where few matches
-    # agree (retrieval, up to 2000: 100 ms of EPnP on a Lund photo); 150 test frames, alternating, the same
-    # medians on a 1- and a 5-minute model, the keyframe step 21.7 against 22.6 ms and 30.8 against 31.4 ms
+    # OpenCV's USAC (P3P samples, MSAC), LM, then pycolmap's Cauchy polish (as for the network's cells): the polish
+    # made the keyframe poses more precise for a few ms; USAC rather than EPnP RANSAC, since 3-point samples need
+    # far fewer iterations where few matches agree (docs/method.md, "Figures behind the code")
     # a pose that fewer than RETRIEVAL_MIN_SHARE of the matches agree with fails, near the prior or not
 
     r = solve_pose(uv, xyz, K, threshold_px=THRESHOLD_PX * width / 640.0, iterations=iterations,

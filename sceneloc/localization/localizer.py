@@ -222,7 +222,7 @@ class Localizer:
         """
         t = time.perf_counter()
         if self._orb is None:
-            # the keyframes' scales; 600 corners instead of 1000: 8 ms less, median 0.089 cm instead of 0.067
+            # the keyframes' scales and corner count: fewer corners were faster but less precise (docs/method.md, "Figures behind the code")
             self._orb = orb(levels=self.model.keyframes.orb_levels)
         gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
         corners = detect(gray, self._orb)

@@ -249,7 +249,7 @@ def inlier_spread(xyz_n3: np.ndarray, cam_from_world: np.ndarray) -> tuple[float
     X = xyz_n3 @ cam_from_world[:3, :3].T + cam_from_world[:3, 3]
     Xc = X - X.mean(0)
     # eigenvalues of the 3x3 scatter, not an SVD of the (n, 3) points: numpy's SVD of a few hundred rows wakes
-    # OpenBLAS's thread pool, whose spinning threads compete with torch's: a network call right after one took
-    # 105 ms instead of 33 (2 cores, a throwaway timing loop)
+    # OpenBLAS's thread pool, whose spinning threads compete with torch's and slowed the next network call
+    # several-fold (docs/method.md, "Figures behind the code")
     ev = np.linalg.eigvalsh(np.einsum("ni,nj->ij", Xc, Xc)) / max(len(X) - 1, 1)  # ascending
     return float(np.sqrt(max(ev[1], 0.0))), float(np.median(X[:, 2]))

@@ -226,8 +226,7 @@ def run_phase(kind: str, phase: int, net: SceneCoordNet, ctx: PhaseContext, stat
             prm.requires_grad_(False)
         params, lr0 = list(net.head.parameters()), cfg.head_lr
         net.head.train()
-    # fused: one kernel for all parameters; the end-to-end step's optimiser update took 4.4 instead of 11-12 ms
-    # (2 threads, CPU without bf16)
+    # fused: one kernel for all parameters, a fraction of the unfused update's time (docs/method.md, "Figures behind the code")
     opt = torch.optim.AdamW(params, lr=lr0, weight_decay=1e-4, fused=dev.type in ("cpu", "cuda"))
     if saved is not None and "opt" in saved:
         opt.load_state_dict(saved["opt"])
