@@ -17,6 +17,7 @@ from tqdm import tqdm
 
 from sceneloc.benchmark.sift import SiftBaseline
 from sceneloc.errors import InputError
+from sceneloc.localization.lens import camera_for_size
 from sceneloc.localization.localizer import Localizer
 from sceneloc.mapping.build import map_images
 from sceneloc.network.model_file import describe_model
@@ -53,8 +54,12 @@ def _localize_all(scene: Scene, run: MethodRun, localize_fn, progress: bool) -> 
 def run_sceneloc(scene: Scene, train_source: Path, model_path: Path, reuse: bool, minutes: float | None,
                  iterations: int | None, device: str, progress: bool, extra_build_s: float = 0.0,
                  threads: int | None = None, before_queries=None, precision: str = "auto",
-                 refine: str = "auto") -> MethodRun:
-    """Train (or reuse) a model, then localize every test frame. ``before_queries()`` runs between the two."""
+                 refine: str = "auto") -> list[MethodRun]:
+    """Train (or reuse) a model, then localize every test frame. ``before_queries()`` runs between the two.
+
+    Where the queries refine with keyframes, the network's own poses are scored too, as a second run
+    ``sceneloc_network`` of the same model (only its queries cost time): the regressor stays visible behind the
+    refinement."""
     run = MethodRun("sceneloc")
     if reuse:
         training = _model_meta(model_path).get("training") or {}
@@ -81,12 +86,29 @@ def run_sceneloc(scene: Scene, train_source: Path, model_path: Path, reuse: bool
     else:
         run.notes.append("poses from the network alone (no keyframe refinement)")
 
-    def fn(image):
-        r = localizer.localize(image, K=scene.K)
-        return r.status, r.cam_from_world
+    # a model trained on an SfM map of these frames knows their lens: queries go through it (as sceneloc localize
+    # does for photos of the map camera's size) instead of taking the scene's pinhole K
+    lens = camera_for_size(localizer.map_cameras, scene.width, scene.height)
+    K = None if lens is not None and lens.distorted else scene.K
+    if K is None:
+        run.notes.append(f"queries undistorted through the map's {lens.model} camera, as its training images were")
 
-    _localize_all(scene, run, fn, progress)
-    return run
+    def queries(loc: Localizer):
+        def fn(image):
+            r = loc.localize(image, K=K)
+            return r.status, r.cam_from_world
+        return fn
+
+    _localize_all(scene, run, queries(localizer), progress)
+    runs = [run]
+    if localizer.refine == "keyframes":
+        alone = MethodRun("sceneloc_network", build_s=run.build_s, map_bytes=run.map_bytes,
+                          notes=["the same model's network alone: its RANSAC pose, LM and Cauchy refinement, no "
+                                 "keyframes (map bytes: the whole file)"])
+        _localize_all(scene, alone, queries(Localizer(model_path, device=device, precision=precision, refine="none")),
+                      progress)
+        runs.append(alone)
+    return runs
 
 
 def _model_meta(path: Path) -> dict:

@@ -15,7 +15,8 @@ from sceneloc.files import write_text_atomic
 from sceneloc.geometry import camera_center, quat_wxyz_from_matrix
 from sceneloc.scenes.sevenscenes import Scene
 
-METHOD_COLOURS = {"sceneloc": (200, 90, 20), "sift": (30, 120, 230)}  # BGR: blue, orange; fixed across plots
+# BGR, fixed across plots: blue, light blue (the same model's network alone), orange
+METHOD_COLOURS = {"sceneloc": (200, 90, 20), "sceneloc_network": (235, 190, 130), "sift": (30, 120, 230)}
 
 
 def frame_file_name(scene: Scene, frame) -> str:

@@ -145,18 +145,18 @@ def run_benchmark(data: str | Path | None = None, out: str | Path = "runs/benchm
         with side or contextlib.nullcontext():
             for method in methods:
                 if method == "sceneloc" and not trains:
-                    run = run_sceneloc(scene, train_source, reuse_path, True, minutes, iterations, device, progress,
-                                       precision=precision, refine=refine)
+                    method_runs = run_sceneloc(scene, train_source, reuse_path, True, minutes, iterations, device,
+                                               progress, precision=precision, refine=refine)
                 elif method == "sceneloc":
                     (out / "models").mkdir(exist_ok=True)
-                    run = run_sceneloc(scene, train_source, out / "models" / f"{scene.name}.pt", False, minutes,
-                                       iterations, device, progress, extra_build_s=sfm_s,
-                                       threads=side.main_threads if side else None,
-                                       before_queries=side.wait if side else None, precision=precision,
-                                       refine=refine)
+                    method_runs = run_sceneloc(scene, train_source, out / "models" / f"{scene.name}.pt", False,
+                                               minutes, iterations, device, progress, extra_build_s=sfm_s,
+                                               threads=side.main_threads if side else None,
+                                               before_queries=side.wait if side else None, precision=precision,
+                                               refine=refine)
                     if side:
-                        run.notes.append(f"trained with {side.main_threads} thread(s) while the sift map was built "
-                                         "on the remaining core")
+                        method_runs[0].notes.append(f"trained with {side.main_threads} thread(s) while the sift map "
+                                                    "was built on the remaining core")
                 elif poses == "sfm":
                     run = run_sift(scene, sfm_dir, True, progress, extra_build_s=sfm_s)
                 elif side:
@@ -165,8 +165,11 @@ def run_benchmark(data: str | Path | None = None, out: str | Path = "runs/benchm
                                      "includes loading the map")
                 else:
                     run = run_sift(scene, sift_dir, False, progress)
-                report["notes"] += [f"{scene.name} {method}: {n}" for n in run.notes]
-                runs.append(run)
+                if method != "sceneloc":
+                    method_runs = [run]
+                for run in method_runs:
+                    report["notes"] += [f"{scene.name} {run.method}: {n}" for n in run.notes]
+                runs += method_runs
         errors = {}
         report["scenes"][scene.name] = {}
         gt = [f.cam_from_world for f in scene.test]
@@ -177,8 +180,9 @@ def run_benchmark(data: str | Path | None = None, out: str | Path = "runs/benchm
             write_method_files(out, scene, run, t_m, r_deg)
         report["plots"] += write_plots(out, scene, runs, errors)
         timings[scene.name] = time.perf_counter() - t_scene
-    for method in methods:
-        report["average"][method] = average([report["scenes"][s][method] for s in report["scenes"]])
+    for method in dict.fromkeys(m for by_method in report["scenes"].values() for m in by_method):
+        report["average"][method] = average([report["scenes"][s][method] for s in report["scenes"]
+                                             if method in report["scenes"][s]])
     timings["total"] = time.perf_counter() - t_start
     env["torch_threads"] = torch.get_num_threads()  # as the queries ran (training may have set it)
     env["parallel_build"] = parallel_used

@@ -53,6 +53,11 @@ def _print(d: dict, indent: int = 0) -> None:
         if isinstance(v, dict):
             print(" " * indent + f"{k}:")
             _print(v, indent + 2)
+        elif isinstance(v, list) and v and all(isinstance(x, dict) for x in v):  # e.g. a model's map cameras
+            print(" " * indent + f"{k}:")
+            for i, x in enumerate(v):
+                print(" " * (indent + 2) + f"[{i}]")
+                _print(x, indent + 4)
         else:
             print(" " * indent + f"{k}: {v}")
 

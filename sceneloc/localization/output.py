@@ -33,12 +33,15 @@ def to_json(results: list[LocalizationResult], model_path: str, threshold_px: fl
 
 
 def table(results: list[LocalizationResult]) -> str:
-    """A short human-readable table (cm, degrees are not needed here: centre in metres). ``keyframes``: the
-    keyframe pose's inliers and how its keyframes were chosen, or - where the pose is the network's."""
-    rows = [("image", "status", "inliers", "ratio", "err px", "keyframes", "centre x y z (m)", "ms", "reason")]
+    """A short human-readable table (cm, degrees are not needed here: centre in metres). ``camera``: where the
+    intrinsics came from, with the lens the image was undistorted with; ``keyframes``: the keyframe pose's inliers
+    and how its keyframes were chosen, or - where the pose is the network's."""
+    rows = [("image", "status", "camera", "inliers", "ratio", "err px", "keyframes", "centre x y z (m)", "ms",
+             "reason")]
     for r in results:
         c = r.camera_center
-        rows.append((r.image, r.status, str(r.inliers) if r.points else "-", f"{r.inlier_ratio:.2f}" if r.points else "-",
+        camera = r.intrinsics_source + (f" ({r.lens['model']})" if r.lens else "") if r.intrinsics_source else "-"
+        rows.append((r.image, r.status, camera, str(r.inliers) if r.points else "-", f"{r.inlier_ratio:.2f}" if r.points else "-",
                      f"{r.reprojection_error_px:.2f}" if math.isfinite(r.reprojection_error_px) else "-",
                      f"{r.keyframe_inliers} ({r.keyframe_mode})" if r.refinement else "-",
                      " ".join(f"{v:+.3f}" for v in c) if c is not None else "-", f"{r.time_ms:.0f}", r.reason))

@@ -228,10 +228,12 @@ def test_benchmark_end_to_end(tmp_path):
         assert options["matcher"] == "exhaustive" and options["pose_neighbours"] is None  # 32 images: all pairs
     scene_root = out / "synthetic"
     test_names = [f"seq-03/frame-{i:06d}.color.png" for i in range(16)]
-    assert set(report["scenes"]) == {"synthetic"} and set(report["average"]) == set(methods.split(","))
+    # the model has keyframes, so its network alone is scored too, as a row of its own
+    rows = methods.split(",") + ["sceneloc_network"]
+    assert set(report["scenes"]) == {"synthetic"} and set(report["average"]) == set(rows)
     for key in ("torch", "pycolmap", "opencv", "kornia", "numpy", "device", "torch_threads", "cpu_count"):
         assert key in report["environment"]
-    for method in methods.split(","):
+    for method in rows:
         entry = report["scenes"]["synthetic"][method]
         assert set(entry) == set(METRIC_KEYS)
         for _, _, key in BUCKETS:
@@ -254,7 +256,7 @@ def test_benchmark_end_to_end(tmp_path):
         img = cv2.imread(str(out / png))
         assert img is not None and img.shape[0] > 300 and img.shape[1] > 300
     md = (out / "report.md").read_text()
-    assert "| synthetic | sceneloc |" in md and "average" in md
+    assert "| synthetic | sceneloc |" in md and "| synthetic | sceneloc_network |" in md and "average" in md
 
     # --models reuses the trained model: no training, same model file bytes in the report
     r2 = _cli("benchmark", str(scene_root), "--out", str(tmp_path / "again"), "--models", str(out / "models"),
