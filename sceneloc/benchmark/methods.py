@@ -19,7 +19,7 @@ from sceneloc.benchmark.sift import SiftBaseline
 from sceneloc.errors import InputError
 from sceneloc.localization.lens import camera_for_size
 from sceneloc.localization.localizer import Localizer
-from sceneloc.mapping.build import map_images
+from sceneloc.mapping.build import known_pose_options, map_images
 from sceneloc.network.model_file import describe_model
 from sceneloc.runtime import pinned, split_cores
 from sceneloc.scenes.sevenscenes import Scene, load_scene
@@ -119,15 +119,9 @@ def _model_meta(path: Path) -> dict:
 
 
 def sift_map_options(scene: Scene) -> dict:
-    """The sift baseline's ``map_images`` options for a scene (its queries then use the same first octave).
-
-    From 640x480 up, SIFT starts at each image's own size (first octave 0, hloc's setting) instead of COLMAP's
-    2x upsampled start: more frames localized, a map built in a third of the time and faster queries. Smaller
-    images keep the upsampled octave (too few features otherwise). 8 nearby cameras are matched per image
-    (``sceneloc map`` uses 15) at the same accuracy in less time. Figures: docs/method.md, "Figures behind the
-    code".
-    """
-    return {"first_octave": 0 if scene.width * scene.height >= 640 * 480 else -1, "pose_neighbours": 8}
+    """The sift baseline's ``map_images`` options for a scene (its queries then use the same first octave):
+    :func:`sceneloc.mapping.build.known_pose_options`."""
+    return known_pose_options(scene.width, scene.height)
 
 
 def run_sift(scene: Scene, map_dir: Path, prebuilt: bool, progress: bool, extra_build_s: float = 0.0) -> MethodRun:

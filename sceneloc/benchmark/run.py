@@ -17,6 +17,7 @@ import torch
 from sceneloc.benchmark.methods import MethodRun, SiftBuild, run_sceneloc, run_sift, sfm_map, sift_map_options
 from sceneloc.benchmark.metrics import average, frame_errors, summarize
 from sceneloc.benchmark.report import write_method_files, write_plots, write_report
+from sceneloc.benchmark.sift import SiftBaseline
 from sceneloc.errors import InputError
 from sceneloc.runtime import cpu_threads, environment
 from sceneloc.scenes.sevenscenes import list_scenes, load_scene
@@ -137,9 +138,17 @@ def run_benchmark(data: str | Path | None = None, out: str | Path = "runs/benchm
         if "sift" in methods and poses == "gt":
             shutil.rmtree(sift_dir, ignore_errors=True)  # a fresh build, so its time is measured
             report["config"]["sift_map"][scene.name] = sift_map_options(scene)
+        # a scene without depth maps: sceneloc trains on the SIFT baseline's triangulation from the known poses,
+        # built once for both and counted in both build times
+        shared_s = None
+        if trains and "sift" in methods and poses == "gt" and not all(f.depth_path for f in scene.train):
+            shared_s = SiftBaseline.build(scene, sift_dir, progress=progress, map_options=sift_map_options(scene))[1]
+            train_source, sfm_s = sift_dir, shared_s
+            report["notes"].append(f"{scene.name}: no depth maps; sceneloc trained on the SIFT baseline's points, "
+                                   f"triangulated from the training poses once ({shared_s:.1f} s, in both build times)")
         # the sift map builds on one core while sceneloc trains on the others (queries still run alone)
         side = SiftBuild(scene, sift_dir) if (parallel and trains and "sift" in methods and poses == "gt"
-                                              and SiftBuild.possible()) else None
+                                              and shared_s is None and SiftBuild.possible()) else None
         parallel_used = parallel_used or side is not None
         runs: list[MethodRun] = []
         with side or contextlib.nullcontext():
@@ -159,6 +168,8 @@ def run_benchmark(data: str | Path | None = None, out: str | Path = "runs/benchm
                                                     "was built on the remaining core")
                 elif poses == "sfm":
                     run = run_sift(scene, sfm_dir, True, progress, extra_build_s=sfm_s)
+                elif shared_s is not None:
+                    run = run_sift(scene, sift_dir, True, progress, extra_build_s=shared_s)
                 elif side:
                     run = run_sift(scene, sift_dir, True, progress, extra_build_s=side.wait())
                     run.notes.append("map built on one core while sceneloc trained on the other(s); build time "

@@ -45,6 +45,19 @@ class MapResult:
 
 # --- API -----------------------------------------------------------------------------------------
 
+def known_pose_options(width: int, height: int) -> dict:
+    """``map_images`` options for triangulating a scene from its known poses, as the SIFT baseline builds its map
+    and as training does for a scene without depth maps (so that the benchmark builds it once for both).
+
+    From 640x480 up, SIFT starts at each image's own size (first octave 0, hloc's setting) instead of COLMAP's
+    2x upsampled start: more frames localized, a map built in a third of the time and faster queries. Smaller
+    images keep the upsampled octave (too few features otherwise). 8 nearby cameras are matched per image
+    (``sceneloc map`` uses 15) at the same accuracy in less time. Figures: docs/method.md, "Figures behind the
+    code".
+    """
+    return {"first_octave": 0 if width * height >= 640 * 480 else -1, "pose_neighbours": 8}
+
+
 def map_images(images: str | Path, out: str | Path, *, camera_model: str | None = None, focal: float | None = None,
                intrinsics: tuple[float, ...] | None = None, single_camera: bool = True,
                matcher: str = "auto", max_image_size: int = 1600, max_features: int = 8192, first_octave: int = -1,

@@ -20,8 +20,9 @@ def option(default, help: str, type=None, choices=None):
 class TrainConfig:
     minutes: float | None = option(10.0, "time budget in minutes (10 unless --iterations is given)", float)
     iterations: int | None = option(None, "iteration budget (with --minutes: whichever ends first)", int)
-    supervision: str = option("auto", "3D targets: depth maps, SfM points, or none (poses only); auto picks what "
-                              "the scene has", choices=("auto", "depth", "sfm", "none"))
+    supervision: str = option("auto", "3D targets: depth maps, SfM points (a map folder's, or SIFT points "
+                              "triangulated from a scene's poses), or none (poses only); auto: depth where the "
+                              "scene has it, else SfM points", choices=("auto", "depth", "sfm", "none"))
     batch: int = option(8, "crops per end-to-end step, each from another training view")
     crop: int = option(128, "crop side in pixels at training resolution (a multiple of 8)")
     scale: float | None = option(None, "training resolution relative to the images (default: about 320 px wide on a "

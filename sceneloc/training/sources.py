@@ -2,6 +2,8 @@
 ``sceneloc map`` folder (registered images, their poses, and SfM points with tracks)."""
 from __future__ import annotations
 
+import tempfile
+import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
@@ -11,6 +13,7 @@ from tqdm import tqdm
 
 from sceneloc.errors import InputError
 from sceneloc.geometry import scale_intrinsics
+from sceneloc.mapping.build import known_pose_options, map_images
 from sceneloc.mapping.map_folder import load_map, map_lenses
 from sceneloc.scenes.sevenscenes import is_scene_folder, load_scene, read_color
 from sceneloc.training.trainset import SPARSE_CELL, TrainingSet, gray, resize, training_size
@@ -89,13 +92,12 @@ def from_scene(root: Path, supervision: str = "auto", scale: float | None = 1.0,
         raise InputError(f"{root}: the scene has no training frames (TrainSplit.txt missing or empty)")
     has_depth = all(f.depth_path is not None for f in frames)
     if supervision == "auto":
-        supervision = "depth" if has_depth else "none"
+        supervision = "depth" if has_depth else "sfm"
     if supervision == "depth" and not has_depth:
         missing = sum(f.depth_path is None for f in frames)
         raise InputError(f"{root}: --supervision depth, but {missing} of {len(frames)} training frames have no depth")
     if supervision == "sfm":
-        raise InputError(f"{root}: --supervision sfm needs a map folder: run `sceneloc map {root} MAP --poses-from {root}` "
-                         "and train on MAP")
+        return triangulated(root, scene.width, scene.height, scale, target_width, progress)
 
     size = training_size(scene.width, scene.height, scale, target_width)
 
@@ -118,6 +120,22 @@ def from_scene(root: Path, supervision: str = "auto", scale: float | None = 1.0,
                        cam_from_world=np.stack([f.cam_from_world for f in frames]), names=[f.name for f in frames],
                        supervision=supervision,
                        depth_mm=np.stack([d for _, d in loaded]) if supervision == "depth" else None)
+
+
+def triangulated(root: Path, width: int, height: int, scale: float | None = 1.0, target_width: int = 320,
+                 progress: bool = True) -> TrainingSet:
+    """The training split of a scene with SIFT points triangulated from its known poses (pycolmap, as ``sceneloc
+    map SCENE MAP --poses-from SCENE`` with the SIFT baseline's options does) as targets, and their tracks for the
+    multi-view loss: 3D supervision for a scene without depth maps. The map is built in a temporary folder; its
+    time is ``triangulation_s``."""
+    t0 = time.perf_counter()
+    with tempfile.TemporaryDirectory(prefix="sceneloc-triangulation-") as tmp:
+        map_dir = Path(tmp) / "map"
+        map_images(root, map_dir, poses_from=root, progress=progress, **known_pose_options(width, height))
+        ts = from_map_folder(map_dir, supervision="sfm", scale=scale, target_width=target_width, progress=progress)
+    ts.cameras = []  # the scene's own pinhole camera: nothing for queries to undistort
+    ts.triangulation_s = round(time.perf_counter() - t0, 1)
+    return ts
 
 
 def load_training_set(source: str | Path, supervision: str = "auto", scale: float | None = 1.0,

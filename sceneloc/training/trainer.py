@@ -182,6 +182,8 @@ def _train(scene, model_path, minutes, iterations, supervision, device, resume, 
                          "phase_steps": list(state["phase_steps"]),
                          "frames": len(ts.images), "final_loss": float(np.mean(recent["loss"])),
                          "inlier_fraction_10px": float(np.mean(recent["inl"])), "device": str(dev), "seed": cfg.seed}}
+    if ts.triangulation_s:  # a scene without depth maps: its SIFT points were triangulated first
+        meta["training"]["triangulation_s"] = ts.triangulation_s
     if ts.cameras:  # the map's lenses: queries from those cameras are undistorted as the training views were
         meta["cameras"] = ts.cameras
     if state.get("int8"):  # activation ranges for int8 queries on a CPU (sceneloc/network/int8.py)

@@ -31,6 +31,7 @@ class TrainingSet:
     # a map folder's lenses (mapping.map_folder.map_lenses): recorded in the model file, so that queries from
     # those cameras are undistorted as these views were
     cameras: list[dict] = field(default_factory=list)
+    triangulation_s: float = 0.0  # a scene without depth: seconds spent triangulating its SIFT points (sources.py)
 
     @property
     def centers(self) -> np.ndarray:

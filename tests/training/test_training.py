@@ -280,3 +280,35 @@ def test_training_threads_do_not_outlive_the_training(tiny_scene, tmp_path):
     want = 1 if before > 1 else 2
     training.train(tiny_scene, tmp_path / "m.pt", minutes=None, iterations=2, supervision="depth", threads=want, **FAST)
     assert torch.get_num_threads() == before  # the benchmark's queries ran on one thread when this leaked
+
+
+def test_a_scene_without_depth_trains_on_points_triangulated_from_its_poses(tiny_scene, tmp_path):
+    """--supervision auto on a depthless scene with known poses: SIFT points triangulated from those poses are
+    the targets (with tracks), and they lie on the surfaces the removed depth maps saw."""
+    import shutil
+
+    from sceneloc.geometry import backproject_depth
+    from sceneloc.training.sources import load_training_set
+
+    shutil.copytree(tiny_scene, tmp_path / "room", ignore=shutil.ignore_patterns("*.depth.png"))
+    ts = load_training_set(tmp_path / "room", progress=False)
+    assert ts.supervision == "sfm" and ts.triangulation_s > 0 and ts.cameras == [] and ts.tracks
+    scene = load_scene(tiny_scene)
+    by_name = {f.name: f for f in scene.train}
+    rng = np.random.default_rng(0)
+    frame = rng.integers(0, len(ts.images), 20000)
+    uv = np.stack([rng.uniform(0, 160, 20000), rng.uniform(0, 120, 20000)], 1)
+    target, _ = ts.targets_at(frame, uv)
+    ok = np.flatnonzero(np.isfinite(target[:, 0]))[:300]
+    assert len(ok) > 100
+    gaps = []
+    for i in ok:  # the depth map's point at the target's own pixel (the 4-px raster cell it was stored in)
+        f = by_name[ts.names[frame[i]].removesuffix(".color.png")]
+        world = backproject_depth(scene.load_depth(f), scene.K, f.world_from_cam)
+        u, v = np.clip(uv[i].astype(int), 0, [159, 119])
+        if np.isfinite(world[v, u]).all():
+            gaps.append(np.linalg.norm(world[v, u] - target[i]))
+    assert np.median(gaps) < 0.03, np.median(gaps)  # cm-level on a 4 m room: a raster cell's depth spread
+    r = training.train(tmp_path / "room", tmp_path / "m.pt", minutes=None, iterations=10, **FAST)
+    meta = read_model_payload(r.model_path)["meta"]
+    assert r.supervision == "sfm" and meta["training"]["triangulation_s"] > 0 and "cameras" not in meta
