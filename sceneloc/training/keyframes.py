@@ -58,7 +58,8 @@ class View:
 def training_views(root: str | Path, use_depth: bool) -> tuple[list[View], bool] | None:
     """The training views of a 7-Scenes-format scene or a ``sceneloc map`` folder (registered images), with
     their depth maps where ``use_depth`` and every view has one, and whether they are a photo collection (a map
-    folder) rather than video; None for anything else."""
+    folder of SfM) rather than video (a scene, or a map folder triangulated from a scene's poses); None for
+    anything else."""
     root = Path(root)
     if is_scene_folder(root):
         scene = load_scene(root)
@@ -67,8 +68,11 @@ def training_views(root: str | Path, use_depth: bool) -> tuple[list[View], bool]
                      (lambda f=f: scene.load_depth(f)) if depth else None) for f in scene.train], False
     if (root / "map.json").is_file():
         m = load_map(root)
+        # a map of a scene's frames from their known poses is that scene's video, whose views see each surface at
+        # the scale of its neighbours: one ORB scale, as for the scene itself (docs/results.md, "Without depth maps")
+        photos = not (m.meta.get("options") or {}).get("poses_from")
         return [View(im.name, lambda im=im: read_color(im.path), im.K, np.linalg.inv(im.cam_from_world))
-                for im in m.images if im.registered], True
+                for im in m.images if im.registered], photos
     return None
 
 

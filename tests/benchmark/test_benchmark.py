@@ -303,3 +303,24 @@ def test_benchmark_with_sfm_poses(sift_scene, tmp_path):
     if alignment["inliers"] >= 0.9 * alignment["matched_images"]:  # a good map: most queries within 10 cm
         assert entry["acc_10cm_10deg"] >= 0.5, entry
     assert not (tmp_path / "run" / "work" / "room" / "sift_map").exists(), "the sfm map is the baseline's map"
+
+
+@pytest.mark.slow
+def test_a_depthless_scene_shares_the_triangulation(tiny_scene, tmp_path):
+    """Without depth maps, sceneloc trains on the SIFT baseline's points triangulated from the known poses: one
+    triangulation, counted in both methods' build times."""
+    import re
+    import shutil
+
+    from sceneloc.benchmark.run import run_benchmark
+    from sceneloc.network.model_file import read_model_payload
+
+    shutil.copytree(tiny_scene, tmp_path / "room", ignore=shutil.ignore_patterns("*.depth.png"))
+    report = run_benchmark(tmp_path / "room", tmp_path / "run", minutes=None, iterations=20, device="cpu",
+                           progress=False, parallel=False)
+    note = next(n for n in report["notes"] if "no depth maps" in n)
+    shared_s = float(re.search(r"once \(([\d.]+) s", note).group(1))
+    room = report["scenes"]["room"]
+    assert room["sceneloc"]["build_s"] >= shared_s and room["sift"]["build_s"] >= shared_s > 0
+    meta = read_model_payload(tmp_path / "run" / "models" / "room.pt")["meta"]
+    assert meta["supervision"] == "sfm" and Path(meta["scene"]) == (tmp_path / "run" / "work" / "room" / "sift_map").resolve()

@@ -227,9 +227,19 @@ def test_map_folder_targets_and_tracks_agree_with_geometry(tiny_scene, tmp_path)
     assert np.median(errs) < 1.0
     r = training.train(tmp_path / "map", tmp_path / "m.pt", minutes=None, iterations=10, **FAST)
     assert r.supervision == "sfm" and r.model_path.exists()
-    # a map folder is a photo collection: its keyframes are triangulated, with ORB at several scales
+    # a map triangulated from a scene's known poses holds that scene's video: its keyframes are triangulated,
+    # with ORB at one scale as for the scene itself; an SfM map (no poses_from) is a photo collection: 8 scales
     kf = load_model(r.model_path).keyframes
-    assert kf.lift == "triangulation" and kf.orb_levels == 8 and kf.offsets[-1] > 0
+    assert kf.lift == "triangulation" and kf.orb_levels == 1 and kf.offsets[-1] > 0
+    import json
+
+    from sceneloc.training.keyframes import training_views
+
+    doc = json.loads((tmp_path / "map" / "map.json").read_text())
+    assert training_views(tmp_path / "map", use_depth=False)[1] is False
+    doc["options"]["poses_from"] = None
+    (tmp_path / "map" / "map.json").write_text(json.dumps(doc))
+    assert training_views(tmp_path / "map", use_depth=False)[1] is True
 
 
 def test_head_warmup_runs_head_then_end_to_end_then_head(tiny_scene, tmp_path, monkeypatch):
