@@ -35,11 +35,7 @@ from tqdm import tqdm
 from sceneloc.errors import InputError
 from sceneloc.files import atomic_torch_save
 from sceneloc.network.encoders import pretrained_encoder, save_encoder
-from sceneloc.network.model import (
-    ENCODER_ARCH_KEYS,
-    Encoder,
-    encoder_arch,
-)
+from sceneloc.network.model import ENCODER_ARCH_KEYS, Encoder, encoder_arch
 from sceneloc.runtime import autocast, pick_device
 from sceneloc.scenes.synthetic import is_rendered, synth_scene
 from sceneloc.training.pretraining import correspondences, project_centre, warped_crop
