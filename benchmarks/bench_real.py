@@ -32,7 +32,7 @@ import pycolmap
 from sceneloc.benchmark.metrics import frame_errors
 from sceneloc.benchmark.sift import SiftBaseline
 from sceneloc.geometry import camera_center
-from sceneloc.localization.lens import camera_for_size, map_cameras
+from sceneloc.localization.lens import MapCamera, camera_for_size
 from sceneloc.localization.localizer import Localizer
 from sceneloc.mapping.build import map_images
 from sceneloc.mapping.map_folder import load_map, map_lenses
@@ -139,7 +139,7 @@ def main() -> None:
     rows["sift"] = score(poses)
     print("sift", rows["sift"], flush=True)
     if args.raw:  # the raw photos through the training map's camera, as sceneloc's --camera auto sees them
-        lenses = map_cameras({"cameras": map_lenses(part)})
+        lenses = [MapCamera.from_meta(d) for d in map_lenses(part)]
         poses = []
         for n, _ in queries:
             rgb = read_color(Path(args.images, n))

@@ -78,7 +78,7 @@ def main() -> None:
     scene = load_scene(scene_dir)
     frames = common.evenly_spaced(scene.test, args.max_test)
     # every option but the swept ones (args has those too, as lists); trains and scores on the CPU
-    extra = {k: v for k, v in config_values(args, TrainConfig).items() if k not in SWEPT}
+    extra = config_values(args, TrainConfig, skip=SWEPT)
     results = common.results_path("bench_train", args.results)
     rows = []
     for enc, sup in ((e, s) for e in args.encoder for s in args.supervision):

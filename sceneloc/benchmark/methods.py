@@ -19,6 +19,7 @@ from sceneloc.benchmark.sift import SiftBaseline
 from sceneloc.errors import InputError
 from sceneloc.localization.lens import camera_for_size
 from sceneloc.localization.localizer import Localizer
+from sceneloc.localization.queries import Query
 from sceneloc.mapping.build import known_pose_options, map_images
 from sceneloc.network.model_file import describe_model
 from sceneloc.runtime import pinned, split_cores
@@ -86,16 +87,16 @@ def run_sceneloc(scene: Scene, train_source: Path, model_path: Path, reuse: bool
     else:
         run.notes.append("poses from the network alone (no keyframe refinement)")
 
-    # a model trained on an SfM map of these frames knows their lens: queries go through it (as sceneloc localize
-    # does for photos of the map camera's size) instead of taking the scene's pinhole K
+    # the frames come with their scene's camera, as for sceneloc localize on a scene folder: the same policy then
+    # takes them through the map's lens where the model was trained on an SfM map of them (queries.prepare_query)
+    scene_camera = Query(scene.name, scene.root, scene.K, (scene.width, scene.height))
     lens = camera_for_size(localizer.map_cameras, scene.width, scene.height)
-    K = None if lens is not None and lens.distorted else scene.K
-    if K is None:
+    if lens is not None and lens.distorted:
         run.notes.append(f"queries undistorted through the map's {lens.model} camera, as its training images were")
 
     def queries(loc: Localizer):
         def fn(image):
-            r = loc.localize(image, K=K)
+            r = loc.localize(image, query=scene_camera)
             return r.status, r.cam_from_world
         return fn
 

@@ -141,7 +141,7 @@ def run_benchmark(data: str | Path | None = None, out: str | Path = "runs/benchm
         # a scene without depth maps: sceneloc trains on the SIFT baseline's triangulation from the known poses,
         # built once for both and counted in both build times
         shared_s = None
-        if trains and "sift" in methods and poses == "gt" and not all(f.depth_path for f in scene.train):
+        if trains and "sift" in methods and poses == "gt" and not scene.train_has_depth:
             shared_s = SiftBaseline.build(scene, sift_dir, progress=progress, map_options=sift_map_options(scene))[1]
             train_source, sfm_s = sift_dir, shared_s
             report["notes"].append(f"{scene.name}: no depth maps; sceneloc trained on the SIFT baseline's points, "

@@ -12,13 +12,15 @@ slower per photo than the table.
 from __future__ import annotations
 
 import functools
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
 import pycolmap
 
-PINHOLE_MODELS = ("SIMPLE_PINHOLE", "PINHOLE")
+from sceneloc.mapping.sfm import UNDISTORTED_MODELS
+
 LENS_MODES = ("auto", "map", "none")  # Localizer(lens=...), ``sceneloc localize --camera``
 
 
@@ -41,7 +43,7 @@ class MapCamera:
 
     @property
     def distorted(self) -> bool:
-        return self.model not in PINHOLE_MODELS
+        return self.model not in UNDISTORTED_MODELS
 
     @functools.cached_property
     def cameras(self) -> tuple[pycolmap.Camera, pycolmap.Camera]:
@@ -75,18 +77,13 @@ class MapCamera:
                                            src[:, 1].reshape(h, w).astype(np.float32), cv2.CV_16SC2)
         return cv2.remap(rgb, *self._tables, interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
 
-    def describe(self) -> dict:
-        w, h = self.undistorted_size
-        return {"model": self.model, "width": self.width, "height": self.height, "params": list(self.params),
-                "undistorted_width": w, "undistorted_height": h}
-
 
 def map_cameras(meta: dict) -> list[MapCamera]:
     """The cameras a model file records (none for models trained on 7-Scenes scenes or by older sceneloc)."""
     return [MapCamera.from_meta(d) for d in meta.get("cameras") or []]
 
 
-def camera_for_size(cameras: list[MapCamera], width: int, height: int) -> MapCamera | None:
+def camera_for_size(cameras: Sequence[MapCamera], width: int, height: int) -> MapCamera | None:
     """The map camera a photo of this size comes from (the one that took most training images), or None."""
     same = [c for c in cameras if (c.width, c.height) == (width, height)]
     return max(same, key=lambda c: c.images) if same else None

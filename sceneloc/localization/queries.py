@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 import re
 import struct
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -225,7 +226,7 @@ class PreparedQuery:
 
 def prepare_query(image: str | Path | np.ndarray, camera: CameraOption, model_K: np.ndarray,
                   model_size: tuple[int, int], K: np.ndarray | None = None, name: str | None = None,
-                  query: Query | None = None, cache: dict | None = None, cameras: list[MapCamera] = (),
+                  query: Query | None = None, cache: dict | None = None, cameras: Sequence[MapCamera] = (),
                   lens: str = "auto") -> PreparedQuery:
     """The one step from an image (a path or an RGB uint8 array) to pixels and checked intrinsics.
 
@@ -253,7 +254,7 @@ def prepare_query(image: str | Path | np.ndarray, camera: CameraOption, model_K:
         return PreparedQuery(name, rgb, K, "given", w, h)
     cli_K = camera.for_image(w, h)
     if cli_K is None and lens != "none":
-        cam = camera_for_size(list(cameras), w, h)
+        cam = camera_for_size(cameras, w, h)
         if cam is None and lens == "map":
             sizes = ", ".join(f"{c.width}x{c.height}" for c in cameras) or "none (not trained on a map folder)"
             raise InputError(f"{name}: --camera map: the {w}x{h} image has no camera of the map (its cameras: "

@@ -54,6 +54,11 @@ class Scene:
     def name(self) -> str:
         return self.root.name
 
+    @property
+    def train_has_depth(self) -> bool:
+        """Whether every training frame has a depth map (what depth supervision and lifted keyframes need)."""
+        return bool(self.train) and all(f.depth_path is not None for f in self.train)
+
     def split(self, which: str) -> list[Frame]:
         if which not in ("train", "test"):
             raise ValueError(f"split must be 'train' or 'test', not {which!r}")

@@ -63,7 +63,7 @@ def training_views(root: str | Path, use_depth: bool) -> tuple[list[View], bool]
     root = Path(root)
     if is_scene_folder(root):
         scene = load_scene(root)
-        depth = use_depth and bool(scene.train) and all(f.depth_path is not None for f in scene.train)
+        depth = use_depth and scene.train_has_depth
         return [View(f.name, lambda f=f: scene.load_color(f), scene.K, f.world_from_cam,
                      (lambda f=f: scene.load_depth(f)) if depth else None) for f in scene.train], False
     if (root / "map.json").is_file():

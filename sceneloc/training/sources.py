@@ -90,7 +90,7 @@ def from_scene(root: Path, supervision: str = "auto", scale: float | None = 1.0,
     frames = scene.train
     if not frames:
         raise InputError(f"{root}: the scene has no training frames (TrainSplit.txt missing or empty)")
-    has_depth = all(f.depth_path is not None for f in frames)
+    has_depth = scene.train_has_depth
     if supervision == "auto":
         supervision = "depth" if has_depth else "sfm"
     if supervision == "depth" and not has_depth:
