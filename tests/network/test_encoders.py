@@ -93,7 +93,7 @@ def test_the_encoder_file_decides_the_network_architecture(tiny_scene, tmp_path)
 
 @pytest.mark.slow
 def test_pretrained_head_training_reduces_angle_error(tiny_scene, tmp_path):
-    from test_training import median_angle_error
+    from helpers import median_angle_error
 
     from sceneloc.scenes.sevenscenes import load_scene
 
