@@ -38,20 +38,24 @@ SWEPT = ("minutes", "iterations", "supervision", "encoder", "seed")  # TrainConf
 
 
 def plot(rows: list[dict], path: Path) -> None:
+    """Accuracy against the whole build time (training, buffer, keyframes, int8 calibration, loading), with
+    keyframes (solid) and the network alone (thin) per encoder and supervision."""
     img = np.full((480, 720, 3), 255, np.uint8)
-    xmax = max(r["minutes"] for r in rows) * 1.05
+    xmax = max(r["train_s"] / 60 for r in rows) * 1.05
     ax = Axes(img, (80, 50, 700, 410), (0.0, xmax), (0.0, 100.0))
-    ax.frame("training minutes (2 CPU cores)", "test frames within 5 cm / 5 deg (%)", "sceneloc train: accuracy vs minutes",
-             yticks=np.arange(0, 101, 20))
+    ax.frame("build minutes, all included (2 CPU cores)", "test frames within 5 cm / 5 deg (%)",
+             "sceneloc train: accuracy vs build time", yticks=np.arange(0, 101, 20))
     entries = []
     for i, (enc, sup) in enumerate(sorted({(r["encoder"], r["supervision"]) for r in rows})):
-        pts = sorted((r["minutes"], 100 * r["acc_5cm_5deg"]) for r in rows
-                     if r["supervision"] == sup and r["encoder"] == enc)
+        mine = sorted((r for r in rows if r["supervision"] == sup and r["encoder"] == enc), key=lambda r: r["train_s"])
+        x = [r["train_s"] / 60 for r in mine]
         colour = PALETTE[i % len(PALETTE)]
-        ax.polyline([p[0] for p in pts], [p[1] for p in pts], colour)
-        ax.dots([p[0] for p in pts], [p[1] for p in pts], colour, 5)
-        entries.append((f"encoder {enc}, supervision {sup}", colour, "line"))
-    ax.legend(entries, "tl")
+        for acc, thickness, what in (([100 * r["acc_5cm_5deg"] for r in mine], 2, "with keyframes"),
+                                     ([100 * r["network"]["acc_5cm_5deg"] for r in mine], 1, "network alone")):
+            ax.polyline(x, acc, colour, thickness)
+            ax.dots(x, acc, colour, 2 + 2 * thickness)
+            entries.append((f"{enc}, {sup}: {what}", colour, "line"))
+    ax.legend(entries, "br")
     write_png(path, img)
 
 
@@ -93,18 +97,23 @@ def main() -> None:
                    "budget": f"{minutes:g} min" if iterations is None else f"{iterations} it",
                    "iterations": r.iterations, "train_s": round(time.time() - t0, 1),
                    **common.evaluate(model, scene, frames)}
+            # the network alone on the same frames: the regressor's own accuracy, not hidden by the keyframes
+            row["network"] = common.evaluate(model, scene, frames, refine="none")
             rows.append(row)
             print(f"{enc:10s} {sup:6s} {row['minutes']:5.1f} min  {r.iterations:6d} it {r.phase_steps}  5cm/5deg {100 * row['acc_5cm_5deg']:5.1f}%  "
                   f"median {100 * (row['median_t_m'] or np.nan):.1f} cm / {row['median_r_deg'] or np.nan:.2f} deg  "
-                  f"query {row['query_ms_median']:.0f} ms", flush=True)
+                  f"query {row['query_ms_median']:.0f} ms  wrong ok {row['wrong_ok']}  network alone "
+                  f"{100 * row['network']['acc_5cm_5deg']:5.1f}% (wrong ok {row['network']['wrong_ok']})", flush=True)
             common.write_results(results, {"scene": str(scene_dir), "test_frames": len(frames),
                                            "train_options": extra, "seed": args.seed, "rows": rows})
-    lines = ["| encoder | supervision | minutes | iterations | 2cm/2° | 5cm/5° | 10cm/10° | median cm | median ° | query ms |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| encoder | supervision | minutes | build s | iterations | 2cm/2° | 5cm/5° | 10cm/10° | median cm | median ° "
+             "| query ms | wrong ok | network alone 5cm/5° | network wrong ok |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
-        lines.append(f"| {r['encoder']} | {r['supervision']} | {r['minutes']:g} | {r['iterations']} | {100 * r['acc_2cm_2deg']:.1f}% | "
+        lines.append(f"| {r['encoder']} | {r['supervision']} | {r['minutes']:g} | {r['train_s']:.0f} | {r['iterations']} | {100 * r['acc_2cm_2deg']:.1f}% | "
                      f"{100 * r['acc_5cm_5deg']:.1f}% | {100 * r['acc_10cm_10deg']:.1f}% | {100 * (r['median_t_m'] or np.nan):.1f} | "
-                     f"{r['median_r_deg'] or np.nan:.2f} | {r['query_ms_median']:.0f} |")
+                     f"{r['median_r_deg'] or np.nan:.2f} | {r['query_ms_median']:.0f} | {r['wrong_ok']} | "
+                     f"{100 * r['network']['acc_5cm_5deg']:.1f}% | {r['network']['wrong_ok']} |")
     (out / "bench_train.md").write_text("\n".join(lines) + "\n")
     plot(rows, out / "bench_train.png")
     print("\n".join(lines))

@@ -43,10 +43,11 @@ def score_frames(cam_from_world_est: Sequence[np.ndarray | None], frames: Sequen
     return summarize(t_m, r_deg, query_ms, build_s, map_bytes)
 
 
-def evaluate(model_path: Path, scene, frames, device: str = "cpu") -> dict:
-    """Localize ``frames`` of ``scene`` with ``sceneloc.Localizer`` (its defaults) and score them: the metrics
-    entry (map_bytes: the model file's size) plus the median network and RANSAC milliseconds."""
-    loc = Localizer(model_path, device=device)
+def evaluate(model_path: Path, scene, frames, device: str = "cpu", refine: str = "auto") -> dict:
+    """Localize ``frames`` of ``scene`` with ``sceneloc.Localizer`` (its defaults; ``refine="none"``: the network
+    alone) and score them: the metrics entry (map_bytes: the model file's size) plus the median network and
+    RANSAC milliseconds."""
+    loc = Localizer(model_path, device=device, refine=refine)
     results = [loc.localize(f.color_path, K=scene.K, name=f.name) for f in frames]
     out = score_frames([r.cam_from_world if r.ok else None for r in results], frames, [r.time_ms for r in results],
                        None, Path(model_path).stat().st_size)

@@ -19,8 +19,10 @@ BUCKETS: tuple[tuple[float, float, str], ...] = (
     (0.05, 5.0, "acc_5cm_5deg"),
     (0.10, 10.0, "acc_10cm_10deg"),
 )
+# a pose reported ok but this far off is a confident wrong pose (issue "Real scenes": the target is none)
+WRONG_T_M, WRONG_R_DEG = 0.25, 10.0
 METRIC_KEYS: tuple[str, ...] = ("frames", "localized", *(b[2] for b in BUCKETS), "median_t_m", "median_r_deg",
-                                "query_ms_median", "query_ms_p90", "build_s", "map_bytes")
+                                "query_ms_median", "query_ms_p90", "build_s", "map_bytes", "wrong_ok")
 
 
 def frame_errors(cam_from_world_est: Sequence[np.ndarray | None],
@@ -45,6 +47,12 @@ def accuracy(t_m: np.ndarray, r_deg: np.ndarray, max_t_m: float, max_r_deg: floa
     return float(np.mean((np.asarray(t_m) <= max_t_m) & (np.asarray(r_deg) <= max_r_deg)))
 
 
+def wrong_ok(t_m: np.ndarray, r_deg: np.ndarray) -> int:
+    """Frames localized (finite error) but more than 25 cm or 10 degrees off: confident wrong poses."""
+    t_m, r_deg = np.asarray(t_m), np.asarray(r_deg)
+    return int(np.sum(np.isfinite(t_m) & ((t_m > WRONG_T_M) | (r_deg > WRONG_R_DEG))))
+
+
 def _median(x: np.ndarray) -> float:
     return float(np.median(x)) if len(x) else math.inf
 
@@ -59,6 +67,7 @@ def summarize(t_m: np.ndarray, r_deg: np.ndarray, query_ms: Sequence[float], bui
         out[key] = accuracy(t_m, r_deg, max_t, max_r)
     out["median_t_m"] = _median(t_m)
     out["median_r_deg"] = _median(r_deg)
+    out["wrong_ok"] = wrong_ok(t_m, r_deg)
     out["query_ms_median"] = _median(q)
     out["query_ms_p90"] = float(np.percentile(q, 90)) if len(q) else math.inf
     out["build_s"] = None if build_s is None else float(build_s)
@@ -69,7 +78,8 @@ def summarize(t_m: np.ndarray, r_deg: np.ndarray, query_ms: Sequence[float], bui
 def average(entries: Sequence[dict]) -> dict:
     """Mean of every key over scenes (the 7-Scenes protocol averages per-scene accuracies).
 
-    A key that is unknown (None) or infinite in any scene is unknown / infinite in the average.
+    A key that is unknown (None) or infinite in any scene is unknown / infinite in the average. ``wrong_ok`` is
+    summed: confident wrong poses are counted, not averaged away.
     """
     out = {}
     for key in METRIC_KEYS:
@@ -77,7 +87,7 @@ def average(entries: Sequence[dict]) -> dict:
         if not vals or any(v is None for v in vals):
             out[key] = None
         else:
-            out[key] = float(np.mean(np.asarray(vals, np.float64)))
+            out[key] = float(np.sum(vals) if key == "wrong_ok" else np.mean(np.asarray(vals, np.float64)))
     return out
 
 

@@ -86,17 +86,17 @@ def report_markdown(report: dict) -> str:
              "Accuracy = % of test frames within both thresholds; failures count as failures (infinite error). "
              "Median errors over all test frames (inf when more than half failed). Query time per frame; "
              "build = training (sceneloc) or feature extraction + triangulation + vocabulary (sift); "
-             "map = bytes needed at query time.", "",
+             "map = bytes needed at query time; wrong ok = poses reported ok but more than 25 cm or 10° off.", "",
              "| scene | method | frames | localized | 2cm/2° | 5cm/5° | 10cm/10° | median t (cm) | median r (°) "
-             "| query ms (median) | query ms (p90) | build (s) | map (MB) |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "| query ms (median) | query ms (p90) | build (s) | map (MB) | wrong ok |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
 
     def row(scene: str, method: str, e: dict) -> str:
         return (f"| {scene} | {method} | {_cell(e['frames'], digits=0)} | {_cell(e['localized'], digits=0)} | "
                 + " | ".join(_cell(e[b[2]], 100) for b in BUCKETS)
                 + f" | {_cell(e['median_t_m'], 100, 2)} | {_cell(e['median_r_deg'], 1, 2)} | "
                 f"{_cell(e['query_ms_median'])} | {_cell(e['query_ms_p90'])} | {_cell(e['build_s'])} | "
-                f"{_cell(e['map_bytes'], 1e-6, 2)} |")
+                f"{_cell(e['map_bytes'], 1e-6, 2)} | {_cell(e.get('wrong_ok'), digits=0)} |")
 
     for scene, by_method in report["scenes"].items():
         for method, e in by_method.items():
