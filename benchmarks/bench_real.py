@@ -29,20 +29,27 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 
-from sceneloc.benchmark.metrics import frame_errors
+from sceneloc.benchmark.metrics import WRONG_R_DEG, frame_errors
 from sceneloc.benchmark.sift import SiftBaseline
 from sceneloc.geometry import camera_center
 from sceneloc.localization.lens import MapCamera, camera_for_size
 from sceneloc.localization.localizer import Localizer
+from sceneloc.localization.trust import untrusted
 from sceneloc.mapping.build import map_images
 from sceneloc.mapping.map_folder import load_map, map_lenses
 from sceneloc.scenes.sevenscenes import read_color
+from sceneloc.training.config import minutes_value
 from sceneloc.training.trainer import train
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # benchmarks/, for common.py, however the script is started
 import common  # noqa: E402
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
+WRONG_T_REL = 0.05  # of the camera spread: Lund's three wrong poses of 2026-12-18 were 11-18% off
+
+
+def _num(x: float) -> float | None:
+    return None if not np.isfinite(x) else round(float(x), 5)
 
 
 def reference_in_train_frame(full, part) -> tuple[dict[str, np.ndarray], float]:
@@ -68,11 +75,18 @@ def reference_in_train_frame(full, part) -> tuple[dict[str, np.ndarray], float]:
     return out, float(np.sqrt(np.mean(resid ** 2)))
 
 
+def trusted_poses(results, keyframes_tried: bool) -> list[np.ndarray | None]:
+    """The poses the localizer's trust rules (sceneloc.localization.trust) let stand, of results found without them."""
+    return [x.cam_from_world if x.ok and not untrusted(x.refinement, x.network_agreement, x.inliers, x.points,
+                                                        keyframes_tried) else None for x in results]
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("images", help="folder of photos of one place")
     ap.add_argument("--test-every", type=int, default=5, help="every k-th image (sorted by name) is held out")
-    ap.add_argument("--minutes", type=float, default=5.0)
+    ap.add_argument("--minutes", type=minutes_value, nargs="+", default=["auto"],
+                    help="training budgets (a model each): minutes, or auto (sceneloc train's default)")
     ap.add_argument("--encoder", nargs="+", default=["finetune", "scratch"])
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--out", default="runs/bench_real")
@@ -105,32 +119,50 @@ def main() -> None:
     print(f"{len(names)} images: {len(train_names)} train, {len(test)} test ({len(queries)} with a reference pose); "
           f"maps in {map_s:.0f} s; alignment RMS {alignment_rms / spread:.2%} of the camera spread", flush=True)
 
-    def score(poses: list[np.ndarray | None]) -> dict:
+    def raw_errors(results) -> tuple[np.ndarray, np.ndarray]:  # every pose's error, trusted or not
+        t_m, r_deg = frame_errors([x.cam_from_world for x in results], [ref[n] for n, _ in queries])
+        return t_m / spread, r_deg
+
+    def score(poses: list[np.ndarray | None], results=None) -> dict:
         t_m, r_deg = frame_errors(poses, [ref[n] for n, _ in queries])  # SfM units, not metres
         t_rel = t_m / spread
-        return {"localized": int(sum(p is not None for p in poses)), "test": len(queries),
-                "t_rel_per_image": t_rel.round(4).tolist(), "r_deg_per_image": r_deg.round(3).tolist(),
-                "median_t_rel": float(np.median(t_rel)), "median_r_deg": float(np.median(r_deg))}
+        out = {"localized": int(sum(p is not None for p in poses)), "test": len(queries),
+               "t_rel_per_image": t_rel.round(4).tolist(), "r_deg_per_image": r_deg.round(3).tolist(),
+               "median_t_rel": float(np.median(t_rel)), "median_r_deg": float(np.median(r_deg)),
+               # a confident wrong pose, in SfM units: more than 5% of the camera spread or 10 degrees off
+               "wrong_ok": int(np.sum(np.isfinite(t_rel) & ((t_rel > WRONG_T_REL) | (r_deg > WRONG_R_DEG))))}
+        if results is not None:  # what a trust rule can look at, per image
+            out["evidence_per_image"] = [{"status": x.status, "t_rel": _num(x_t), "r_deg": _num(x_r), "inliers": x.inliers, "points": x.points,
+                                          "refinement": x.refinement, "keyframe_mode": x.keyframe_mode,
+                                          "keyframe_inliers": x.keyframe_inliers, "reason": x.reason,
+                                          "network_agreement": x.network_agreement}
+                                         for x, x_t, x_r in zip(results, *raw_errors(results))]
+        return out
 
     rows = {}
-    for enc in args.encoder:
-        model = out / f"model_{enc}_{args.minutes:g}min.pt"
-        r = train(out / "map_train", model, minutes=args.minutes, encoder=enc, device="cpu", threads=args.threads)
+    for enc, minutes in ((e, m) for e in args.encoder for m in args.minutes):
+        tag = "auto" if minutes == "auto" else f"{minutes:g}min"
+        model = out / f"model_{enc}_{tag}.pt"
+        t_build = time.time()
+        r = train(out / "map_train", model, minutes=minutes, encoder=enc, device="cpu", threads=args.threads)
+        build = {"iterations": r.iterations, "build_s": round(time.time() - t_build, 1), "stop": r.stop,
+                 "excluded": [e["name"] for e in r.excluded], "held_out": r.held_out}
+        name = f"sceneloc {enc}" + ("" if len(args.minutes) == 1 else f" {tag}")
         for refine in ("auto", "none"):  # with the keyframes (where the model has them) and the network alone
-            loc = Localizer(model, device="cpu", refine=refine)
-            poses = [loc.localize(im.path, K=im.K).cam_from_world for _, im in queries]
-            key = f"sceneloc {enc}" + (", network alone" if refine == "none" else
-                                       ", keyframes" if loc.refine == "keyframes" else "")
-            rows[key] = {"iterations": r.iterations, **score(poses)}
-            print(key, rows[key], flush=True)
+            # the trust rules are applied here (trusted_poses), so that the evidence kept is every pose's
+            loc = Localizer(model, device="cpu", refine=refine, trust=False)
+            results = [loc.localize(im.path, K=im.K) for _, im in queries]
+            key = name + (", network alone" if refine == "none" else ", keyframes" if loc.refine == "keyframes" else "")
+            rows[key] = {**build, **score(trusted_poses(results, loc.refine == "keyframes"), results)}
+            print(key, {k: v for k, v in rows[key].items() if k != "evidence_per_image"}, flush=True)
         if args.raw:
             for lens in ("auto", "none"):  # the raw photo through the map's lens, or as a pinhole photo
-                loc = Localizer(model, device="cpu", lens=lens)
+                loc = Localizer(model, device="cpu", lens=lens, trust=False)
                 results = [loc.localize(Path(args.images, n)) for n, _ in queries]
-                key = f"sceneloc {enc}, raw photos, " + ("through the map's lens" if lens == "auto" else "no lens")
-                rows[key] = {"iterations": r.iterations, "intrinsics": sorted({x.intrinsics_source for x in results}),
-                             **score([x.cam_from_world for x in results])}
-                print(key, rows[key], flush=True)
+                key = name + ", raw photos, " + ("through the map's lens" if lens == "auto" else "no lens")
+                rows[key] = {**build, "intrinsics": sorted({x.intrinsics_source for x in results}),
+                             **score(trusted_poses(results, loc.refine == "keyframes"), results)}
+                print(key, {k: v for k, v in rows[key].items() if k != "evidence_per_image"}, flush=True)
     sift = SiftBaseline(out / "map_train")
     poses = []
     for _, im in queries:
@@ -150,10 +182,13 @@ def main() -> None:
         print("sift raw", rows["sift, raw photos, through the map's lens"], flush=True)
     path = common.write_results(common.results_path("bench_real", args.results), {
         "images": args.images, "train": train_names, "test": [n for n, _ in queries], "minutes": args.minutes,
+        "map_s": round(map_s, 1),
         "threads": args.threads, "camera_spread": spread, "alignment_rms_rel": alignment_rms / spread, "rows": rows})
-    lines = ["| method | localized | median t (% of camera spread) | median r (deg) |", "|---|---|---|---|"]
+    lines = ["| method | localized | median t (% of camera spread) | median r (deg) | wrong ok | build s |",
+             "|---|---|---|---|---|---|"]
     for k, v in rows.items():
-        lines.append(f"| {k} | {v['localized']}/{v['test']} | {100 * v['median_t_rel']:.1f} | {v['median_r_deg']:.2f} |")
+        lines.append(f"| {k} | {v['localized']}/{v['test']} | {100 * v['median_t_rel']:.2f} | {v['median_r_deg']:.2f} "
+                     f"| {v['wrong_ok']} | {v.get('build_s', '')} |")
     (out / "bench_real.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
     print(f"result: {path}")

@@ -6,8 +6,8 @@ from pathlib import Path
 
 PACKAGE = Path(__file__).resolve().parents[1] / "sceneloc"
 
-# cli -> benchmark -> training / localization -> network / mapping -> scenes -> foundations (CONTRIBUTING.md)
-LAYERS = {"cli": 5, "benchmark": 4, "training": 3, "localization": 3, "network": 2, "mapping": 2, "scenes": 1}
+# cli -> benchmark -> training -> localization -> network / mapping -> scenes -> foundations (CONTRIBUTING.md)
+LAYERS = {"cli": 6, "benchmark": 5, "training": 4, "localization": 3, "network": 2, "mapping": 2, "scenes": 1}
 FOUNDATIONS = 0  # errors, files, geometry, runtime and the package itself
 
 
@@ -19,7 +19,7 @@ def module_name(path: Path) -> str:
 def layer(module: str) -> tuple[int, str]:
     """(rank, stage) of a sceneloc module: the stage is its subpackage, or "" for the foundations."""
     if module == "sceneloc.__main__":  # ``python -m sceneloc``: the entry point, above the CLI
-        return 6, "__main__"
+        return 7, "__main__"
     parts = module.split(".")
     stage = parts[1] if len(parts) > 1 and parts[1] in LAYERS else ""
     return (LAYERS[stage] if stage else FOUNDATIONS), stage

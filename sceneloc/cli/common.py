@@ -27,7 +27,11 @@ def add_config_arguments(p: argparse.ArgumentParser, cls, skip: tuple[str, ...] 
         kind = f.metadata.get("type") or type(f.default)
         kw = {"choices": list(f.metadata["choices"])} if f.metadata.get("choices") else {}
         default = (defaults or {}).get(f.name, f.default)
-        p.add_argument(f"--{f.name.replace('_', '-')}", type=kind, default=default, help=f.metadata.get("help"), **kw)
+        flag = f"--{f.name.replace('_', '-')}"
+        if kind is bool:  # --check-views / --no-check-views
+            p.add_argument(flag, action=argparse.BooleanOptionalAction, default=default, help=f.metadata.get("help"))
+            continue
+        p.add_argument(flag, type=kind, default=default, help=f.metadata.get("help"), **kw)
 
 
 def config_values(args: argparse.Namespace, cls, skip: tuple[str, ...] = ()) -> dict:

@@ -14,7 +14,7 @@ def add_parser(sub) -> None:
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("scene", help="7-Scenes-format scene folder or `sceneloc map` output folder")
     p.add_argument("model", help="output model file (.pt)")
-    add_config_arguments(p, TrainConfig, defaults={"minutes": None})  # 10 unless --iterations is given
+    add_config_arguments(p, TrainConfig, defaults={"minutes": None})  # auto unless --iterations is given
     add_device_argument(p)
     p.add_argument("--resume", action="store_true", help="continue from MODEL.ckpt")
     p.set_defaults(func=run)
@@ -23,8 +23,13 @@ def add_parser(sub) -> None:
 def run(args) -> int:
     options = config_values(args, TrainConfig)
     if options["minutes"] is None and options["iterations"] is None:
-        options["minutes"] = 10.0
+        options["minutes"] = "auto"
     r = train(args.scene, args.model, device=args.device, resume=args.resume, **options)
     print(f"wrote {r.model_path} ({r.bytes / 1e6:.1f} MB): {r.iterations} iterations in {r.seconds:.0f} s, "
           f"supervision {r.supervision}, {r.inlier_fraction:.0%} of cells within 10 px at the end")
+    if r.stop:
+        print(f"stopped: {r.stop}")
+    if r.excluded:
+        print(f"left out {len(r.excluded)} training view(s) whose poses disagree with their neighbours': "
+              + ", ".join(e["name"] for e in r.excluded))
     return 0

@@ -21,8 +21,17 @@ from sceneloc.geometry import camera_center, invert_rigid, quat_wxyz_from_matrix
 from sceneloc.localization import pnp
 from sceneloc.localization.keyframes import confident, refine_pose
 from sceneloc.localization.lens import LENS_MODES, map_cameras
-from sceneloc.localization.pnp import ROBUST_SCALE, PnPResult, inlier_spread, refine_lm, refine_robust, solve_pose
+from sceneloc.localization.pnp import (
+    ROBUST_SCALE,
+    PnPResult,
+    inlier_spread,
+    refine_lm,
+    refine_robust,
+    reprojection_errors,
+    solve_pose,
+)
 from sceneloc.localization.queries import CameraOption, Query, prepare_query
+from sceneloc.localization.trust import untrusted
 from sceneloc.network import int8
 from sceneloc.network.keyframes import detect, orb
 from sceneloc.network.model_file import load_model
@@ -75,6 +84,9 @@ class LocalizationResult:
     time_ms_keyframes: float = 0.0
     bad_input: bool = False  # failed because of the input (unreadable file, unusable intrinsics)
     lens: dict | None = None  # the lens the photo was undistorted with (then width, height, K are the undistorted's)
+    # the network's cells within the inlier threshold under the final pose: independent evidence for a pose that
+    # the keyframes gave (for the network's own pose, its inliers)
+    network_agreement: int = 0
 
     @property
     def ok(self) -> bool:
@@ -110,7 +122,8 @@ class LocalizationResult:
              "time_ms": round(self.time_ms, 3), "time_ms_network": round(self.time_ms_network, 3),
              "time_ms_ransac": round(self.time_ms_ransac, 3),
              "refinement": self.refinement or None, "keyframe_mode": self.keyframe_mode or None,
-             "keyframe_inliers": self.keyframe_inliers, "time_ms_keyframes": round(self.time_ms_keyframes, 3)}
+             "keyframe_inliers": self.keyframe_inliers, "time_ms_keyframes": round(self.time_ms_keyframes, 3),
+             "network_agreement": self.network_agreement}
         return d
 
 
@@ -129,14 +142,16 @@ class Localizer:
     The chosen one is ``self.refine``. ``lens`` "auto" undistorts a photo from the map's camera (the model
     file's ``cameras``: same image size, no intrinsics from the caller or the command line) as the training
     images were undistorted; "map" requires such a camera; "none" takes every photo as a pinhole image
-    (:mod:`sceneloc.localization.lens`).
+    (:mod:`sceneloc.localization.lens`). ``trust`` False skips the evidence rules of
+    :mod:`sceneloc.localization.trust` (to study them: benchmarks/bench_trust.py).
     """
 
     def __init__(self, model_path: str | Path, device: str = "auto", threshold_px: float = DEFAULT_THRESHOLD_PX,
                  iterations: int | None = None, min_inliers: int | None = None,
                  min_inlier_ratio: float = DEFAULT_MIN_INLIER_RATIO, camera: CameraOption | None = None,
-                 precision: str = "auto", refine: str = "auto", lens: str = "auto"):
+                 precision: str = "auto", refine: str = "auto", lens: str = "auto", trust: bool = True):
         self.device = pick_device(device)
+        self.trust = trust
         self.model_path = Path(model_path)
         self.model = load_model(model_path, self.device)
         self.precision = _pick_precision(precision, self.model, self.device, self.model_path)
@@ -206,6 +221,11 @@ class Localizer:
 
             if not self._refine_with_keyframes(res, rgb, gem_c, polish_network_pose) and res.ok:
                 polish_network_pose()  # the network's pose stands
+        if res.ok:
+            res.network_agreement = int(np.sum(reprojection_errors(uv, xyz, K, res.cam_from_world) < thr))
+            why = untrusted(res.refinement, res.network_agreement, res.inliers, res.points, use_kf) if self.trust else ""
+            if why:
+                res.status, res.reason, res.cam_from_world = "failed", why, None
         res.time_ms = 1000 * (time.perf_counter() - t0)
         return res
 

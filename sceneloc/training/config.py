@@ -11,6 +11,11 @@ from sceneloc.network.encoders import ENCODERS
 from sceneloc.network.keyframes import MAX_KEYFRAMES
 
 
+def minutes_value(text: str) -> float | str:
+    """A ``--minutes`` value: "auto" or a number of minutes."""
+    return "auto" if str(text).strip().lower() == "auto" else float(text)
+
+
 def option(default, help: str, type=None, choices=None):
     """A config field with its command-line help (``type``: the flag's type where the default is None)."""
     return field(default=default, metadata={"help": help, "type": type, "choices": choices})
@@ -18,8 +23,17 @@ def option(default, help: str, type=None, choices=None):
 
 @dataclass
 class TrainConfig:
-    minutes: float | None = option(10.0, "time budget in minutes (10 unless --iterations is given)", float)
-    iterations: int | None = option(None, "iteration budget (with --minutes: whichever ends first)", int)
+    # auto: 1.6 minutes on the default room, 100% within 5cm/5deg (docs/experiments/2026-12-18_build-to-accuracy.md)
+    minutes: float | str | None = option("auto", "time budget in minutes, or auto: train in cycles (1, 1, 2, 4 ... "
+                                         "minutes) until a few held-out training views stop improving, at most "
+                                         "--max-minutes (auto unless --iterations is given)", minutes_value)
+    iterations: int | None = option(None, "iteration budget (with --minutes N: whichever ends first)", int)
+    max_minutes: float = option(10.0, "with --minutes auto: the most training minutes")
+    first_minutes: float = option(1.0, "with --minutes auto: the first cycle's minutes")
+    validation_views: int = option(8, "with --minutes auto: training views held out to decide when to stop (at "
+                                   "most one in 12; none in scenes of fewer than 12 views, which train one cycle)")
+    check_views: bool = option(True, "before training, leave out views whose poses disagree with their "
+                               "neighbours' (matches that do not fit the given poses)")
     supervision: str = option("auto", "3D targets: depth maps, SfM points (a map folder's, or SIFT points "
                               "triangulated from a scene's poses), or none (poses only); auto: depth where the "
                               "scene has it, else SfM points", choices=("auto", "depth", "sfm", "none"))

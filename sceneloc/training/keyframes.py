@@ -78,7 +78,7 @@ def training_views(root: str | Path, use_depth: bool) -> tuple[list[View], bool]
 
 @torch.no_grad()
 def build_keyframes(root, encoder: torch.nn.Module, net_K: np.ndarray, max_keyframes: int = MAX_KEYFRAMES,
-                    progress: bool = True, use_depth: bool = True) -> Keyframes | None:
+                    progress: bool = True, use_depth: bool = True, exclude: set[str] = frozenset()) -> Keyframes | None:
     """Keyframes from up to ``max_keyframes`` evenly spaced training views of ``root``, or None where there are
     no views (or fewer than two to triangulate from, or no corner with a point).
 
@@ -91,6 +91,9 @@ def build_keyframes(root, encoder: torch.nn.Module, net_K: np.ndarray, max_keyfr
     if not found or not found[0]:
         return None
     views, photos = found
+    views = [v for v in views if v.name not in exclude]  # views left out of training (their poses lie, or held out)
+    if not views:
+        return None
     depth = views[0].load_depth is not None
     if not depth and len(views) < 2:
         return None

@@ -11,7 +11,9 @@ fine-tune).
 """
 from __future__ import annotations
 
+import dataclasses
 import math
+import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -30,13 +32,15 @@ from sceneloc.network.keyframes import Keyframes
 from sceneloc.network.model import OUTPUT_STRIDE, SceneCoordNet, arch_kwargs, encoder_arch, fuse_conv_bn, normalise_gray
 from sceneloc.network.model_file import save_model
 from sceneloc.runtime import autocast, cpu_has_fast_bf16, pick_device
+from sceneloc.training.auto import Validation, cycle_minutes, stop_reason, threshold_t, validate, validation_views
 from sceneloc.training.batches import make_batch
 from sceneloc.training.buffer import build_buffer, head_flat
 from sceneloc.training.config import TrainConfig
-from sceneloc.training.keyframes import build_keyframes
+from sceneloc.training.keyframes import build_keyframes, training_views
 from sceneloc.training.objective import PhaseContext, make_cells, phase_context, scene_loss
 from sceneloc.training.sources import load_training_set
 from sceneloc.training.trainset import TrainingSet
+from sceneloc.training.view_check import ViewCheck, check_views, without_views
 
 ARCH = {"name": "sceneloc-fcn", "version": 1, "encoder": "scratch", "encoder_width": 16, "channels": 256,
         "head_hidden": 256, "encoder_last_kernel": 3, "encoder_mid_channels": 256}
@@ -52,6 +56,9 @@ class TrainResult:
     bytes: int
     supervision: str
     phase_steps: list[int]  # steps of the head warm-up, the end-to-end phase and the head on the buffer
+    stop: str = ""  # --minutes auto: why training stopped
+    excluded: list[dict] = dataclasses.field(default_factory=list)  # views left out: their poses disagree
+    held_out: list[str] = dataclasses.field(default_factory=list)  # --minutes auto: views held out to validate
 
 
 def _scene_normalisation(ts: TrainingSet) -> tuple[np.ndarray, float]:
@@ -73,7 +80,7 @@ def new_state(kinds, phase: int = 0) -> dict:
             "phases": list(kinds), "phase_steps": [0] * len(kinds)}
 
 
-def train(scene: str | Path, model_path: str | Path, minutes: float | None = 10.0, iterations: int | None = None,
+def train(scene: str | Path, model_path: str | Path, minutes: float | str | None = "auto", iterations: int | None = None,
           supervision: str = "auto", device: str = "auto", resume: bool = False, seed: int = 0,
           progress: bool = True, **options) -> TrainResult:
     """Train a model for one scene and write it to ``model_path`` (atomically).
@@ -95,8 +102,12 @@ def train(scene: str | Path, model_path: str | Path, minutes: float | None = 10.
 
 def _train(scene, model_path, minutes, iterations, supervision, device, resume, seed, progress, **options) -> TrainResult:
     cfg = TrainConfig(minutes=minutes, iterations=iterations, supervision=supervision, seed=seed, **options)
+    if cfg.minutes == "auto" and cfg.iterations is not None:  # an iteration budget is a fixed budget
+        cfg.minutes = None
     if cfg.minutes is None and cfg.iterations is None:
         raise InputError("train: give --minutes or --iterations")
+    if cfg.minutes != "auto" and cfg.minutes is not None and not cfg.minutes > 0:
+        raise InputError(f"train: --minutes must be positive or auto, got {cfg.minutes}")
     if cfg.encoder not in ENCODERS:
         raise InputError(f"train: --encoder {cfg.encoder}: unknown (one of {', '.join(ENCODERS)})")
     if cfg.encoder in FROZEN:
@@ -124,6 +135,23 @@ def _train(scene, model_path, minutes, iterations, supervision, device, resume, 
     ts = load_training_set(scene, supervision=cfg.supervision, scale=cfg.scale,
                            target_width=320 if dev.type == "cpu" or cfg.encoder in FROM_PRETRAINED else 640,
                            progress=progress)
+    view_check = None
+    if cfg.check_views:
+        view_check = check_views(ts, progress)
+        for e in view_check.excluded:
+            _say(progress, f"train: leaving out {e['name']}: {e['reason']}")
+    left_out = {e["name"] for e in view_check.excluded} if view_check else set()
+    auto = cfg.minutes == "auto"
+    held_out = validation_views([n for n in ts.names if n not in left_out], cfg.validation_views) if auto else []
+    held_out_views, thr_t = [], 0.0
+    if held_out:
+        found = training_views(scene, use_depth=False)
+        by_name = {v.name: v for v in (found[0] if found else [])}
+        held_out_views = [by_name[n] for n in held_out if n in by_name]
+        held_out = [v.name for v in held_out_views]
+        thr_t = threshold_t(not found[1], np.array([v.world_from_cam for v in held_out_views]))
+    left_out |= set(held_out)
+    ts = without_views(ts, left_out)
     center, scale = _scene_normalisation(ts)
     net = SceneCoordNet(center=center, scale=scale, **arch_kwargs(arch))
     if cfg.encoder in FROM_PRETRAINED:
@@ -131,11 +159,13 @@ def _train(scene, model_path, minutes, iterations, supervision, device, resume, 
     elif cfg.encoder == "random":
         fit_batchnorm(net.encoder, ts.images, torch.device("cpu"), seed=cfg.seed)
     net.to(dev).to(memory_format=torch.channels_last)
-    # head warm-up on the pretrained features (finetune only), end to end, then the head on the tuned features
+    # head warm-up on the pretrained features (finetune only), end to end, then the head on the tuned features;
+    # with --minutes auto the later cycles restart from end to end (the head is warm by then)
     kinds = ("head", "e2e", "head")
     if ts.supervision == "none":
         warmup = 0.0
     shares = (warmup, 1.0 - cfg.head_fraction - warmup, cfg.head_fraction)
+    later_shares = (0.0, 1.0 - cfg.head_fraction, cfg.head_fraction)
     state = new_state(kinds)
     ckpt = checkpoint_path(model_path)
     saved = None
@@ -148,29 +178,86 @@ def _train(scene, model_path, minutes, iterations, supervision, device, resume, 
         net.load_state_dict(saved["net"])
         state = saved["state"]
     state.setdefault("phase_steps", [0] * len(kinds))  # checkpoints from before phase_steps lack it
+    state.setdefault("cycle", 0)
+    state.setdefault("cycle_minutes", [])
     W, H = ts.images[0].shape[1], ts.images[0].shape[0]
     ctx = phase_context(ts, cfg, dev)
     recent: dict = {"loss": [], "inl": []}
     keyframes, keyframe_s, encoder_final = None, 0.0, False
+    history = [Validation(**v) for v in state.get("validation", [])]
+    stop = ""
 
     def finish_encoder() -> None:
         """The encoder is final (the last head phase): its int8 ranges and the keyframes, within that budget."""
         nonlocal keyframes, keyframe_s, encoder_final
         if "int8" not in state:  # checkpointed: a resumed run keeps it
             state["int8"] = _int8_record(net.encoder, ts)
-        keyframes, keyframe_s = _build_keyframes(scene, net, ts, cfg, progress)  # not checkpointed: built again
+        keyframes, keyframe_s = _build_keyframes(scene, net, ts, cfg, progress, exclude=left_out)
         encoder_final = True
 
-    for phase in range(len(kinds)):
-        if phase < state["phase"] or shares[phase] == 0:
-            continue
-        if phase > state["phase"]:
-            state.update(phase=phase, phase_step=0, phase_elapsed=0.0, tau_start=None)
-            saved = None
-        budget_s = cfg.minutes * 60 * shares[phase] if cfg.minutes is not None else None
-        its = max(1, round(cfg.iterations * shares[phase])) if cfg.iterations is not None else None
-        run_phase(kinds[phase], phase, net, ctx, state, budget_s, its, ckpt, saved, recent, progress,
-                  on_final_encoder=finish_encoder)
+    while True:
+        cycle = state["cycle"]
+        if auto:
+            minutes_c = cycle_minutes(cycle, cfg.first_minutes, cfg.max_minutes, sum(state["cycle_minutes"]))
+        else:
+            minutes_c = cfg.minutes
+        encoder_final = False
+        for phase in range(len(kinds)):
+            share = (shares if cycle == 0 else later_shares)[phase]
+            if phase < state["phase"] or share == 0:
+                continue
+            if phase > state["phase"]:
+                state.update(phase=phase, phase_step=0, phase_elapsed=0.0, tau_start=None)
+                saved = None
+            budget_s = minutes_c * 60 * share if minutes_c is not None else None
+            its = max(1, round(cfg.iterations * share)) if cfg.iterations is not None else None
+            run_phase(kinds[phase], phase, net, ctx, state, budget_s, its, ckpt, saved, recent, progress,
+                      on_final_encoder=finish_encoder)
+        if not auto:
+            break
+        state["cycle_minutes"].append(minutes_c)
+        if not encoder_final:  # no head phase ran last (head_fraction 0)
+            keyframes, keyframe_s = _build_keyframes(scene, net, ts, cfg, progress, exclude=left_out)
+        done = sum(state["cycle_minutes"])
+        if not held_out:
+            stop = f"one cycle of {done:g} minutes: too few training views to hold some out"
+            break
+        meta = _meta(cfg, arch, scene, ts, center, scale, warmup, state, recent, dev, W, H, view_check, held_out,
+                     history, "")
+        trial = model_path.with_name(model_path.name + ".validate.pt")
+        save_model(trial, net.eval(), meta, keyframes=keyframes)
+        history.append(validate(trial, held_out_views, str(dev), done, thr_t))
+        trial.unlink(missing_ok=True)
+        state["validation"] = [dataclasses.asdict(v) for v in history]
+        v = history[-1]
+        stop = stop_reason(history, done, cfg.max_minutes)
+        _say(progress, f"train: after {done:g} min, {v.right}/{v.views} held-out views right with keyframes, "
+                       f"{v.right_network}/{v.views} with the network alone" + (f"; stop ({stop})" if stop else ""))
+        if stop:
+            break
+        fresh = new_state(kinds, phase=1)  # the next cycle starts end to end; totals and history carry over
+        fresh.update(step=state["step"], elapsed=state["elapsed"], cycle=cycle + 1, phase_steps=state["phase_steps"],
+                     cycle_minutes=state["cycle_minutes"], validation=state["validation"])
+        state = fresh
+    meta = _meta(cfg, arch, scene, ts, center, scale, warmup, state, recent, dev, W, H, view_check, held_out, history,
+                 stop)
+    if not encoder_final:  # no head phase ran last (head_fraction 0)
+        keyframes, keyframe_s = _build_keyframes(scene, net, ts, cfg, progress, exclude=left_out)
+    if keyframes is not None:
+        meta["keyframes"] = {"count": len(keyframes), "points": int(keyframes.offsets[-1]),
+                             "seconds": keyframe_s, "lift": keyframes.lift}
+    nbytes = save_model(model_path, net.eval(), meta, keyframes=keyframes)
+    ckpt.unlink(missing_ok=True)
+    return TrainResult(model_path=model_path, iterations=state["step"], seconds=state["elapsed"],
+                       final_loss=float(np.mean(recent["loss"])), inlier_fraction=float(np.mean(recent["inl"])),
+                       bytes=nbytes, supervision=ts.supervision, phase_steps=list(state["phase_steps"]), stop=stop,
+                       excluded=view_check.excluded if view_check else [], held_out=held_out)
+
+
+def _meta(cfg: TrainConfig, arch: dict, scene, ts: TrainingSet, center, scale: float, warmup: float, state: dict,
+          recent: dict, dev, W: int, H: int, view_check: ViewCheck | None, held_out: list[str],
+          history: list[Validation], stop: str) -> dict:
+    """The model file's metadata (docs/formats/model_file.md)."""
     meta = {"arch": arch, "sceneloc_version": __version__, "scene": str(Path(scene).resolve()),
             "train_size": [W, H], "K": ts.reference_K().tolist(), "center": center.tolist(), "scale": scale,
             "supervision": ts.supervision,
@@ -188,16 +275,17 @@ def _train(scene, model_path, minutes, iterations, supervision, device, resume, 
         meta["cameras"] = ts.cameras
     if state.get("int8"):  # activation ranges for int8 queries on a CPU (sceneloc/network/int8.py)
         meta["int8"] = state["int8"]
-    if not encoder_final:  # no head phase ran last (head_fraction 0)
-        keyframes, keyframe_s = _build_keyframes(scene, net, ts, cfg, progress)
-    if keyframes is not None:
-        meta["keyframes"] = {"count": len(keyframes), "points": int(keyframes.offsets[-1]),
-                             "seconds": keyframe_s, "lift": keyframes.lift}
-    nbytes = save_model(model_path, net.eval(), meta, keyframes=keyframes)
-    ckpt.unlink(missing_ok=True)
-    return TrainResult(model_path=model_path, iterations=state["step"], seconds=state["elapsed"],
-                       final_loss=float(np.mean(recent["loss"])), inlier_fraction=float(np.mean(recent["inl"])),
-                       bytes=nbytes, supervision=ts.supervision, phase_steps=list(state["phase_steps"]))
+    if view_check is not None:  # the views left out because their poses disagree with their neighbours'
+        meta["training"]["view_check"] = view_check.to_meta()
+    if cfg.minutes == "auto":
+        meta["training"]["auto"] = {"held_out": held_out, "cycle_minutes": state["cycle_minutes"],
+                                    "validation": [v.to_meta() for v in history], "stop": stop}
+    return meta
+
+
+def _say(progress: bool, line: str) -> None:
+    if progress:
+        tqdm.write(line, file=sys.stderr)
 
 
 def run_phase(kind: str, phase: int, net: SceneCoordNet, ctx: PhaseContext, state: dict, budget_s: float | None,
@@ -208,7 +296,7 @@ def run_phase(kind: str, phase: int, net: SceneCoordNet, ctx: PhaseContext, stat
     ``state`` is the checkpointed progress (:func:`new_state`), updated in place; ``on_final_encoder`` is called
     once the last phase's buffer is built, when the encoder will not change any more."""
     cfg, ts, dev, px = ctx.cfg, ctx.ts, ctx.dev, ctx.px
-    rng = np.random.default_rng(cfg.seed + 7919 * phase + state["phase_step"])
+    rng = np.random.default_rng(cfg.seed + 7919 * phase + 104729 * state.get("cycle", 0) + state["phase_step"])
     if kind == "e2e":
         params, lr0 = list(net.parameters()), cfg.lr
         net.train()
@@ -289,13 +377,13 @@ def run_phase(kind: str, phase: int, net: SceneCoordNet, ctx: PhaseContext, stat
         raise
     bar.n = 1000
     bar.close()
-    state["phase_steps"][phase] = state["phase_step"]
+    state["phase_steps"][phase] += state["phase_step"]  # summed over the cycles of --minutes auto
     for prm in net.parameters():
         prm.requires_grad_(True)
 
 
 def _build_keyframes(scene, net: SceneCoordNet, ts: TrainingSet, cfg: TrainConfig,
-                     progress: bool) -> tuple[Keyframes | None, float]:
+                     progress: bool, exclude: set[str] = frozenset()) -> tuple[Keyframes | None, float]:
     """(keyframes or None where there are none, seconds), from the final encoder.
 
     Keyframes lift corners with the depth maps only where training may use them (``--supervision none`` or
@@ -303,7 +391,7 @@ def _build_keyframes(scene, net: SceneCoordNet, ts: TrainingSet, cfg: TrainConfi
     t0 = time.monotonic()
     keyframes = None if not cfg.keyframes else build_keyframes(
         scene, fuse_conv_bn(net.encoder).eval(), ts.reference_K(), cfg.keyframes, progress,
-        use_depth=ts.supervision == "depth")
+        use_depth=ts.supervision == "depth", exclude=exclude)
     return keyframes, round(time.monotonic() - t0, 1)
 
 

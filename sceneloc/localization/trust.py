@@ -1,0 +1,30 @@
+"""When a pose is ``ok``: independent evidence must agree with it.
+
+A pose from the keyframes (ORB matches with stored training views) is ok only where the network's own cells
+agree with it: at least :data:`MIN_NETWORK_AGREEMENT` of them within the inlier threshold under that pose. A
+pose from the network alone is ok only where a large enough share of its cells are inliers; where keyframes
+were there and could not confirm it, that share must be larger (:data:`MIN_SHARE_UNCONFIRMED`): on Lund, the
+network's poses that the keyframes did not confirm were the wrong ones. The figures behind these thresholds:
+docs/experiments/2026-12-18_trust.md.
+"""
+from __future__ import annotations
+
+MIN_NETWORK_AGREEMENT = 20  # network cells within the threshold under a keyframe pose
+MIN_SHARE = 0.0  # inlier share of the network's pose with --refine none (the RANSAC checks stand)
+MIN_SHARE_UNCONFIRMED = 0.25  # ... where the model's keyframes were tried and did not confirm it
+
+
+def untrusted(refinement: str, network_agreement: int, inliers: int, points: int, keyframes_tried: bool) -> str:
+    """Why an ok pose cannot be trusted ("" when it can): ``refinement`` "keyframes" for a keyframe pose."""
+    if refinement == "keyframes":
+        if network_agreement < MIN_NETWORK_AGREEMENT:
+            return (f"unconfirmed: only {network_agreement} of the network's {points} cells agree with the keyframes' "
+                    f"pose (at least {MIN_NETWORK_AGREEMENT} needed)")
+        return ""
+    share = inliers / points if points else 0.0
+    need = MIN_SHARE_UNCONFIRMED if keyframes_tried else MIN_SHARE
+    if share < need:
+        return (f"unconfirmed: the keyframes did not confirm the network's pose, and only {100 * share:.0f}% of its "
+                f"cells are inliers (at least {100 * need:.0f}% needed without keyframes)" if keyframes_tried else
+                f"unconfirmed: only {100 * share:.0f}% of the network's cells are inliers (at least {100 * need:.0f}%)")
+    return ""

@@ -1,0 +1,130 @@
+"""``--minutes auto``: train in cycles until held-out training views say that more training no longer helps.
+
+A handful of training views (evenly spaced, :func:`validation_views`) are held out of training and keyframes.
+Each cycle ends with a finished model (the schedule of every phase ends within its cycle: a warm restart, as
+SGDR), which localizes the held-out views as a query would, with the keyframes and with the network alone.
+Training stops when every held-out view is well within the accuracy buckets, when a cycle did not improve on
+the one before (a plateau), or at the cap; the model is the last cycle's, and its file says why it stopped.
+Cycle budgets double the time so far (1, 1, 2, 4 ... minutes), so a scene that needs more gets it at no more
+than twice the time it needed. Where the figures behind these defaults are: docs/experiments/2026-12-18_build-to-accuracy.md.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from sceneloc.geometry import pose_error
+from sceneloc.localization.localizer import Localizer
+
+# a view is right within 5 cm / 5 degrees (metric scenes) or 1% of the camera spread / 5 degrees (SfM units)
+RIGHT_T_M, RIGHT_R_DEG, RIGHT_T_SPREAD = 0.05, 5.0, 0.01
+# every held-out view within 5 cm / 5 deg and their median within this share of the thresholds: done
+CONVERGED_SHARE = 0.3
+PLATEAU_GAIN = 0.8  # a cycle whose median translation error is not below this share of the last one's: a plateau
+MIN_VIEWS_TO_HOLD_OUT = 12  # scenes with fewer training views train one cycle (nothing to spare)
+
+
+def validation_count(n_views: int, wanted: int) -> int:
+    """How many of ``n_views`` training views to hold out: ``wanted``, at most one in 12, at least 2."""
+    if n_views < MIN_VIEWS_TO_HOLD_OUT or wanted <= 0:
+        return 0
+    return int(min(wanted, max(2, n_views // 12)))
+
+
+def validation_views(names: list[str], wanted: int) -> list[str]:
+    """The training views to hold out: evenly spaced, away from both ends (the ends of a video are its odd views)."""
+    k = validation_count(len(names), wanted)
+    if not k:
+        return []
+    idx = np.linspace(0, len(names) - 1, k + 2)[1:-1].round().astype(int)
+    return [names[i] for i in idx]
+
+
+def cycle_minutes(cycle: int, first: float, cap: float, done: float) -> float:
+    """Budget of cycle ``cycle`` (0-based): ``first``, then as much as all cycles so far (``done``), within ``cap``."""
+    want = first if cycle == 0 else done
+    return max(0.0, min(want, cap - done))
+
+
+@dataclass
+class Validation:
+    """One cycle's check on the held-out views."""
+
+    minutes: float  # training budget so far
+    right: int  # held-out views within the thresholds, with the keyframes (the queries' default)
+    right_network: int  # ... with the network alone
+    views: int
+    median_t: float  # metres (or SfM units)
+    median_r_deg: float
+    threshold_t: float
+
+    def to_meta(self) -> dict:
+        return {"minutes": round(self.minutes, 2), "right": self.right, "right_network": self.right_network,
+                "views": self.views, "median_t": _finite(self.median_t), "median_r_deg": _finite(self.median_r_deg),
+                "threshold_t": self.threshold_t}
+
+
+def _finite(x: float) -> float | None:
+    return round(float(x), 5) if math.isfinite(x) else None
+
+
+def threshold_t(metric: bool, world_from_cam: np.ndarray) -> float:
+    """The translation threshold: 5 cm in a metric scene, else 1% of the training cameras' spread (RMS)."""
+    if metric:
+        return RIGHT_T_M
+    c = world_from_cam[:, :3, 3]
+    return RIGHT_T_SPREAD * float(np.sqrt(np.mean(np.sum((c - c.mean(0)) ** 2, 1))))
+
+
+def validate(model_path: Path, views, device: str, minutes: float, thr_t: float) -> Validation:
+    """Localize the held-out ``views`` (``training.keyframes.View``) with the model file and score them."""
+    errors = {}
+    for refine in ("auto", "none"):
+        loc = Localizer(model_path, device=device, refine=refine)
+        errs = []
+        for v in views:
+            r = loc.localize(v.load_rgb(), K=v.K, name=v.name)
+            if not r.ok:
+                errs.append((math.inf, math.inf))
+                continue
+            dt, dr = pose_error(r.cam_from_world, np.linalg.inv(v.world_from_cam))
+            errs.append((dt, math.degrees(dr)))
+        errors[refine] = np.array(errs, np.float64).reshape(-1, 2)
+
+    def right(e):
+        return int(np.sum((e[:, 0] <= thr_t) & (e[:, 1] <= RIGHT_R_DEG)))
+
+    e = errors["auto"]
+    return Validation(minutes, right(e), right(errors["none"]), len(views), float(np.median(e[:, 0])),
+                      float(np.median(e[:, 1])), thr_t)
+
+
+def stop_reason(history: list[Validation], done: float, cap: float) -> str:
+    """Why to stop after the last cycle of ``history`` ("" to go on); ``done``: minutes trained, ``cap``: the most."""
+    last = history[-1]
+    # right = ok and within the thresholds, and a keyframe pose is ok only where the network's cells agree with it
+    # (sceneloc/localization/trust.py): a barely trained network does not pass as converged behind its keyframes
+    if (last.right == last.views and last.median_t <= CONVERGED_SHARE * last.threshold_t
+            and last.median_r_deg <= CONVERGED_SHARE * RIGHT_R_DEG):
+        return (f"converged: all {last.views} held-out views within the thresholds, median {_fmt_t(last)} / "
+                f"{last.median_r_deg:.2f} deg ({last.right_network} with the network alone)")
+    if len(history) >= 2:
+        prev = history[-2]
+        if (last.right <= prev.right and last.right_network <= prev.right_network
+                and not last.median_t < PLATEAU_GAIN * prev.median_t):
+            return (f"plateau: {last.right}/{last.views} held-out views right ({last.right_network} with the network "
+                    f"alone), median {_fmt_t(last)}, after {prev.right} ({prev.right_network}) and {_fmt_t(prev)} "
+                    f"with half the training")
+    if done >= cap - 1e-6:
+        return f"cap: {cap:g} minutes of training ({last.right}/{last.views} held-out views right)"
+    return ""
+
+
+def _fmt_t(v: Validation) -> str:
+    if not math.isfinite(v.median_t):
+        return "inf"
+    return f"{100 * v.median_t:.1f} cm" if v.threshold_t == RIGHT_T_M else f"{v.median_t / v.threshold_t:.2f}% of spread"
+

@@ -1,0 +1,75 @@
+"""``--minutes auto``: cycles, held-out views and why training stops (sceneloc/training/auto.py)."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from sceneloc.network.model_file import load_model
+from sceneloc.training import auto
+from sceneloc.training.auto import Validation, cycle_minutes, stop_reason, threshold_t, validation_views
+from sceneloc.training.trainer import train
+
+
+def v(right, right_network, median_t, views=8, minutes=1.0, median_r=0.5, thr=0.05):
+    return Validation(minutes, right, right_network, views, median_t, median_r, thr)
+
+
+def test_cycles_double_the_time_so_far_within_the_cap():
+    done, budgets = 0.0, []
+    for c in range(6):
+        m = cycle_minutes(c, 1.0, 10.0, done)
+        budgets.append(m)
+        done += m
+    assert budgets == [1.0, 1.0, 2.0, 4.0, 2.0, 0.0]  # 1, 2, 4, 8 minutes so far, then the cap of 10
+
+
+def test_held_out_views_are_few_spread_and_none_in_small_scenes():
+    names = [f"v{i:03d}" for i in range(600)]
+    held = validation_views(names, 8)
+    assert len(held) == 8 and held[0] != names[0] and held[-1] != names[-1]
+    idx = [names.index(n) for n in held]
+    assert np.ptp(np.diff(idx)) <= 1  # evenly spaced
+    assert len(validation_views(names[:30], 8)) == 2  # at most one in 12, at least 2
+    assert validation_views(names[:11], 8) == []
+
+
+def test_stop_reasons():
+    # every held-out view right, with the keyframes and the network alone, well within the thresholds
+    assert stop_reason([v(8, 8, 0.005)], 1.0, 10.0).startswith("converged")
+    assert "3 with the network alone" in stop_reason([v(8, 3, 0.005)], 1.0, 10.0)
+    assert stop_reason([v(8, 8, 0.04)], 1.0, 10.0) == ""  # right, but not well within the thresholds
+    assert stop_reason([v(6, 4, 0.04), v(7, 5, 0.03)], 2.0, 10.0) == ""  # better: go on
+    assert stop_reason([v(7, 5, 0.03), v(7, 5, 0.029)], 4.0, 10.0).startswith("plateau")
+    assert stop_reason([v(7, 5, 0.03), v(7, 6, 0.029)], 4.0, 10.0) == ""  # the network still improves
+    assert stop_reason([v(7, 5, 0.03), v(7, 6, 0.029)], 10.0, 10.0).startswith("cap")
+    assert "inf" in stop_reason([v(0, 0, math.inf), v(0, 0, math.inf)], 2.0, 10.0)
+
+
+def test_threshold_is_metric_or_a_share_of_the_camera_spread():
+    world_from_cam = np.repeat(np.eye(4)[None], 4, 0)
+    world_from_cam[:, 0, 3] = [-2.0, -2.0, 2.0, 2.0]  # RMS distance 2 from the mean
+    assert threshold_t(True, world_from_cam) == auto.RIGHT_T_M
+    assert threshold_t(False, world_from_cam) == pytest.approx(0.02)
+
+
+@pytest.mark.slow
+def test_auto_holds_views_out_validates_and_says_why_it_stopped(tmp_path):
+    from sceneloc.scenes.synthetic import synth_scene
+
+    scene = synth_scene(tmp_path / "room", frames=40, train_seqs=2, test_seqs=1, width=160, height=120, seed=3,
+                        progress=False)
+    model = tmp_path / "m.pt"
+    r = train(scene, model, minutes="auto", first_minutes=0.05, max_minutes=0.1, device="cpu", crop=64, scale=1.0,
+              progress=False, keyframes=10)
+    assert r.stop  # converged, a plateau or the cap, said in words
+    assert len(r.held_out) == 6  # one in 12 of 80 views
+    meta = load_model(model).meta
+    a = meta["training"]["auto"]
+    assert a["held_out"] == r.held_out and a["stop"] == r.stop
+    assert 1 <= len(a["validation"]) <= 2 and sum(a["cycle_minutes"]) <= 0.1 + 1e-9
+    assert all(0 <= x["right"] <= x["views"] == 6 for x in a["validation"])
+    kf = load_model(model).keyframes
+    assert kf is not None and not set(kf.names) & set(r.held_out)  # held out of the keyframes too
+    assert meta["training"]["frames"] == 80 - 6
