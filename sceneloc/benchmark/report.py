@@ -79,7 +79,7 @@ def report_markdown(report: dict) -> str:
     lines = ["# sceneloc benchmark", "",
              f"Data: `{cfg['data']}`; training poses: {cfg['poses']}"
              + (f" ({cfg['sfm_mapper']} SfM, sim3-aligned to the ground truth)" if cfg["poses"] == "sfm" else "")
-             + (f"; sceneloc budget: {cfg['minutes']} min" + (f" / {cfg['iterations']} iterations"
+             + (f"; sceneloc budget: {cfg['minutes']}" + ("" if cfg["minutes"] == "auto" else " min") + (f" / {cfg['iterations']} iterations"
                                                               if cfg.get("iterations") else "")
                 if "sceneloc" in cfg["methods"] else "")
              + f"; device: {report['environment']['device']}.", "",

@@ -63,7 +63,7 @@ PARALLEL_MIN_CORES = 4
 
 
 def run_benchmark(data: str | Path | None = None, out: str | Path = "runs/benchmark", scenes: list[str] | None = None,
-                  methods: tuple[str, ...] = METHODS, minutes: float | None = 10.0, iterations: int | None = None,
+                  methods: tuple[str, ...] = METHODS, minutes: float | str | None = "auto", iterations: int | None = None,
                   poses: str = "gt", models: str | Path | None = None, device: str = "auto", sfm_mapper: str = "incremental",
                   synthetic: bool = False, frames: int = 300, width: int = 640, height: int = 480, seed: int = 0,
                   progress: bool = True, parallel: bool | None = None, precision: str = "auto",

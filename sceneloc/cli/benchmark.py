@@ -7,6 +7,7 @@ from pathlib import Path
 from sceneloc.benchmark.run import METHODS, PARALLEL_MIN_CORES, run_benchmark
 from sceneloc.cli.common import add_device_argument
 from sceneloc.localization.localizer import PRECISIONS, REFINEMENTS
+from sceneloc.training.config import minutes_value
 
 
 def add_parser(sub) -> None:
@@ -20,7 +21,8 @@ def add_parser(sub) -> None:
     p.add_argument("--scenes", default=None, help="comma-separated scene folder names (default: all)")
     p.add_argument("--out", default="runs/benchmark", help="output folder")
     p.add_argument("--methods", default=",".join(METHODS), help=f"comma-separated, from {', '.join(METHODS)}")
-    p.add_argument("--minutes", type=float, default=10.0, help="training budget of sceneloc per scene")
+    p.add_argument("--minutes", type=minutes_value, default="auto",
+                   help="training budget of sceneloc per scene: minutes, or auto (until held-out views stop improving)")
     p.add_argument("--iterations", type=int, default=None, help="cap on sceneloc's training iterations")
     p.add_argument("--poses", choices=["gt", "sfm"], default="gt",
                    help="training poses: ground truth, or an SfM map of the training images (sim3-aligned to GT for scoring)")

@@ -9,9 +9,14 @@ docs/experiments/2026-12-18_trust.md.
 """
 from __future__ import annotations
 
-MIN_NETWORK_AGREEMENT = 20  # network cells within the threshold under a keyframe pose
-MIN_SHARE = 0.0  # inlier share of the network's pose with --refine none (the RANSAC checks stand)
-MIN_SHARE_UNCONFIRMED = 0.25  # ... where the model's keyframes were tried and did not confirm it
+# above chance: a network that has not learnt the scene agrees with 0-3 cells; over 1000 room test frames of 10
+# models (0.5-10 min builds) no keyframe pose was wrong, and 5 keep every right one of the 2- to 10-minute models
+MIN_NETWORK_AGREEMENT = 5  # network cells within the threshold under a keyframe pose
+# --refine none: 66 wrong ok poses of 1000 without a share, 1 at 30% (right ones 416 -> 378, all lost in
+# models of 2 minutes or less)
+MIN_SHARE = 0.3  # inlier share of the network's own pose
+# Lund: every pose the keyframes did not confirm was 13-120% of the camera spread off, at 8-24% inliers
+MIN_SHARE_UNCONFIRMED = 0.3  # ... where the model's keyframes were tried and did not confirm it
 
 
 def untrusted(refinement: str, network_agreement: int, inliers: int, points: int, keyframes_tried: bool) -> str:
@@ -25,6 +30,6 @@ def untrusted(refinement: str, network_agreement: int, inliers: int, points: int
     need = MIN_SHARE_UNCONFIRMED if keyframes_tried else MIN_SHARE
     if share < need:
         return (f"unconfirmed: the keyframes did not confirm the network's pose, and only {100 * share:.0f}% of its "
-                f"cells are inliers (at least {100 * need:.0f}% needed without keyframes)" if keyframes_tried else
+                f"cells are inliers (at least {100 * need:.0f}% needed then)" if keyframes_tried else
                 f"unconfirmed: only {100 * share:.0f}% of the network's cells are inliers (at least {100 * need:.0f}%)")
     return ""

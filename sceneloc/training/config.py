@@ -24,12 +24,14 @@ def option(default, help: str, type=None, choices=None):
 @dataclass
 class TrainConfig:
     # auto: 1.6 minutes on the default room, 100% within 5cm/5deg (docs/experiments/2026-12-18_build-to-accuracy.md)
-    minutes: float | str | None = option("auto", "time budget in minutes, or auto: train in cycles (1, 1, 2, 4 ... "
+    minutes: float | str | None = option("auto", "time budget in minutes, or auto: train in cycles (2, 2, 4 ... "
                                          "minutes) until a few held-out training views stop improving, at most "
                                          "--max-minutes (auto unless --iterations is given)", minutes_value)
     iterations: int | None = option(None, "iteration budget (with --minutes N: whichever ends first)", int)
     max_minutes: float = option(10.0, "with --minutes auto: the most training minutes")
-    first_minutes: float = option(1.0, "with --minutes auto: the first cycle's minutes")
+    # 2: a network of 1 minute disagreed with its own keyframes on 6% of the default room's test frames, and a
+    # second 1-minute cycle (a warm restart) left it worse than one 2-minute build (docs/experiments/2026-12-18_build-to-accuracy.md)
+    first_minutes: float = option(2.0, "with --minutes auto: the first cycle's minutes")
     validation_views: int = option(8, "with --minutes auto: training views held out to decide when to stop (at "
                                    "most one in 12; none in scenes of fewer than 12 views, which train one cycle)")
     check_views: bool = option(True, "before training, leave out views whose poses disagree with their "
