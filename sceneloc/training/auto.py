@@ -23,6 +23,10 @@ from sceneloc.localization.localizer import Localizer
 RIGHT_T_M, RIGHT_R_DEG, RIGHT_T_SPREAD = 0.05, 5.0, 0.01
 # every held-out view within 5 cm / 5 deg and their median within this share of the thresholds: done
 CONVERGED_SHARE = 0.3
+# ... and the network alone right on at least this share of them: after 2 minutes on the default room the
+# keyframes had 8/8 and the network 1/8, and the whole benchmark gave 91.3% (network alone 7.7%), the
+# network's agreement being what makes a keyframe pose trusted (docs/experiments/2026-12-18_build-to-accuracy.md)
+CONVERGED_NETWORK_SHARE = 0.5
 PLATEAU_GAIN = 0.8  # a cycle whose median translation error is not below this share of the last one's: a plateau
 MIN_VIEWS_TO_HOLD_OUT = 12  # scenes with fewer training views train one cycle (nothing to spare)
 
@@ -107,8 +111,8 @@ def stop_reason(history: list[Validation], done: float, cap: float) -> str:
     last = history[-1]
     # right = ok and within the thresholds, and a keyframe pose is ok only where the network's cells agree with it
     # (sceneloc/localization/trust.py): a barely trained network does not pass as converged behind its keyframes
-    if (last.right == last.views and last.median_t <= CONVERGED_SHARE * last.threshold_t
-            and last.median_r_deg <= CONVERGED_SHARE * RIGHT_R_DEG):
+    if (last.right == last.views and last.right_network >= CONVERGED_NETWORK_SHARE * last.views
+            and last.median_t <= CONVERGED_SHARE * last.threshold_t and last.median_r_deg <= CONVERGED_SHARE * RIGHT_R_DEG):
         return (f"converged: all {last.views} held-out views within the thresholds, median {_fmt_t(last)} / "
                 f"{last.median_r_deg:.2f} deg ({last.right_network} with the network alone)")
     if len(history) >= 2:

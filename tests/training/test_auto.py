@@ -38,7 +38,8 @@ def test_held_out_views_are_few_spread_and_none_in_small_scenes():
 def test_stop_reasons():
     # every held-out view right, with the keyframes and the network alone, well within the thresholds
     assert stop_reason([v(8, 8, 0.005)], 1.0, 10.0).startswith("converged")
-    assert "3 with the network alone" in stop_reason([v(8, 3, 0.005)], 1.0, 10.0)
+    assert "4 with the network alone" in stop_reason([v(8, 4, 0.005)], 1.0, 10.0)
+    assert stop_reason([v(8, 3, 0.005)], 1.0, 10.0) == ""  # the keyframes alone do not make a model converged
     assert stop_reason([v(8, 8, 0.04)], 1.0, 10.0) == ""  # right, but not well within the thresholds
     assert stop_reason([v(6, 4, 0.04), v(7, 5, 0.03)], 2.0, 10.0) == ""  # better: go on
     assert stop_reason([v(7, 5, 0.03), v(7, 5, 0.029)], 4.0, 10.0).startswith("plateau")
