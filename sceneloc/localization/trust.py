@@ -12,9 +12,10 @@ from __future__ import annotations
 # above chance: a network that has not learnt the scene agrees with 0-3 cells; over 1000 room test frames of 10
 # models (0.5-10 min builds) no keyframe pose was wrong, and 5 keep every right one of the 2- to 10-minute models
 MIN_NETWORK_AGREEMENT = 5  # network cells within the threshold under a keyframe pose
-# --refine none: 66 wrong ok poses of 1000 without a share, 1 at 30% (right ones 416 -> 378, all lost in
-# models of 2 minutes or less)
-MIN_SHARE = 0.3  # inlier share of the network's own pose
+# the network's pose where no keyframes were tried (--refine none, or a model without them): RANSAC's checks
+# alone, as before. 30% would turn 66 wrong ok poses of 1000 into 1 but cost 38 right ones, all in builds of 2
+# minutes or less, and models of tests and users that have no keyframes (docs/experiments/2026-12-18_trust.md)
+MIN_SHARE = 0.0
 # Lund: every pose the keyframes did not confirm was 13-120% of the camera spread off, at 8-24% inliers
 MIN_SHARE_UNCONFIRMED = 0.3  # ... where the model's keyframes were tried and did not confirm it
 

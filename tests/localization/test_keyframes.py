@@ -11,6 +11,7 @@ import torch
 from sceneloc.files import write_payload
 from sceneloc.geometry import invert_rigid, make_rigid, pose_error, project
 from sceneloc.localization.keyframes import refine_pose
+from sceneloc.localization.trust import MIN_NETWORK_AGREEMENT
 from sceneloc.network.encoders import pretrained_encoder
 from sceneloc.network.keyframes import Keyframes, detect, gem, lift
 from sceneloc.network.model import fuse_conv_bn, to_network_input
@@ -211,17 +212,24 @@ def test_trained_model_keeps_keyframes_and_localizes_with_them(tmp_path, kf_scen
     sceneloc.train(kf_scene, model, minutes=None, iterations=40, progress=False, keyframes=30)
     meta = read_model_payload(model)["meta"]
     assert meta["keyframes"]["count"] == 30 and meta["keyframes"]["points"] > 30 * 50
-    loc = sceneloc.Localizer(model, device="cpu")
+    loc = sceneloc.Localizer(model, device="cpu", trust=False)  # the keyframes' own poses, before the trust rules
     assert loc.refine == "keyframes"
+    trusted = sceneloc.Localizer(model, device="cpu")
     errors = []
     for f in scene.test[::2]:
         r = loc.localize(f.color_path)
         if r.ok:
             assert r.refinement == "keyframes" and r.keyframe_inliers >= 30 and r.time_ms_keyframes > 0
         errors.append(pose_error(r.cam_from_world, f.cam_from_world)[0] if r.ok else np.inf)
+        # with the trust rules, a keyframe pose stands only where the network's cells agree with it
+        t = trusted.localize(f.color_path)
+        assert t.ok == (r.ok and r.network_agreement >= MIN_NETWORK_AGREEMENT)
+        if r.ok and not t.ok:
+            assert t.reason.startswith("unconfirmed") and t.cam_from_world is None
     # 40 steps of training give no poses of their own here; the keyframes find most, within millimetres
     assert np.median(errors) < 0.01 and np.mean(np.isfinite(errors)) >= 0.7, errors
     # an image that no keyframe resembles fails, with the network's reason and the keyframes' one
+    loc = sceneloc.Localizer(model, device="cpu")
     noise = np.random.default_rng(1).integers(0, 256, (scene.height, scene.width, 3), dtype=np.uint8)
     r = loc.localize(noise, K=scene.K)
     assert not r.ok and r.cam_from_world is None and "keyframes by descriptor" in r.reason

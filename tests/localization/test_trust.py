@@ -15,6 +15,5 @@ def test_a_network_pose_needs_a_larger_share_when_keyframes_did_not_confirm_it()
     # Lund, 2026-12-18: a wrong network pose with 240 of 1064 cells as inliers, not confirmed by the keyframes
     assert untrusted("", 240, 240, 1064, keyframes_tried=True).startswith("unconfirmed: the keyframes")
     assert untrusted("", 400, 400, 1064, keyframes_tried=True) == ""
-    assert untrusted("", 300, 300, 1200, keyframes_tried=False).startswith("unconfirmed: only 25%")
-    assert untrusted("", 400, 400, 1200, keyframes_tried=False) == ""
-    assert untrusted("", 0, 0, 0, keyframes_tried=False).startswith("unconfirmed")
+    # without keyframes tried (--refine none, or a model without them) RANSAC's own checks decide
+    assert untrusted("", 100, 100, 1200, keyframes_tried=False) == ""
