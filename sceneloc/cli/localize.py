@@ -5,6 +5,7 @@ import argparse
 import json
 import math
 import sys
+import uuid
 
 import torch
 from tqdm import tqdm
@@ -18,10 +19,12 @@ from sceneloc.localization.localizer import (
     DEFAULT_THRESHOLD_PX,
     PRECISIONS,
     REFINEMENTS,
+    LocalizationResult,
     Localizer,
 )
 from sceneloc.localization.output import table, to_json, txt_lines
 from sceneloc.localization.queries import CameraOption, gather_queries, parse_intrinsics
+from sceneloc.localization.tracking import localize_sequence
 
 
 def add_parser(sub) -> None:
@@ -29,7 +32,8 @@ def add_parser(sub) -> None:
                        description="Localize images with a trained sceneloc model: scene coordinates, RANSAC PnP, "
                                    "refinement. Output format: docs/formats/localization_output.md.",
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("model", help="model file written by `sceneloc train`")
+    p.add_argument("model", help="model file written by `sceneloc train` (with --server: the scene's name on the "
+                                 "service)")
     p.add_argument("images", nargs="+", metavar="IMAGE",
                    help="image files, folders of images, 7-Scenes sequence folders (colour frames) or scene folders "
                         "(test split)")
@@ -60,8 +64,21 @@ def add_parser(sub) -> None:
     p.add_argument("--refine", choices=REFINEMENTS, default="auto",
                    help="auto = refine each pose with ORB matches against the model's keyframes where it has them "
                         "(more precise, and finds poses the network missed), none = the network's pose only")
+    p.add_argument("--sequence", action="store_true",
+                   help="the images are consecutive frames of one camera, in the order given: each is localized "
+                        "with a motion prior from the poses before it (falling back to full relocalization where "
+                        "the prior disagrees), as the service does in a session")
+    p.add_argument("--server", metavar="URL", help="localize on a running `sceneloc serve` (e.g. http://127.0.0.1:8000) "
+                                                   "instead of loading the model here; MODEL is then the scene's name")
+    p.add_argument("--token", help=f"bearer token for --server (default: the {TOKEN_ENV} environment variable)")
     add_device_argument(p)
     p.set_defaults(func=run)
+
+
+TOKEN_ENV = "SCENELOC_TOKEN"
+# what a service decides for itself: with --server these must keep their defaults
+_LOCAL_ONLY = {"threshold": DEFAULT_THRESHOLD_PX, "iterations": None, "min_inlier_ratio": DEFAULT_MIN_INLIER_RATIO,
+               "threads": None, "precision": "auto", "refine": "auto", "camera": "auto", "device": "auto"}
 
 
 def run(args) -> int:
@@ -80,13 +97,17 @@ def run(args) -> int:
     queries = gather_queries(args.images)
     if not 0 <= args.min_inlier_ratio < 1:
         raise InputError(f"--min-inlier-ratio {args.min_inlier_ratio:g}: must be in [0, 1)")
-    loc = Localizer(args.model, device=args.device, threshold_px=args.threshold, iterations=args.iterations,
-                    min_inlier_ratio=args.min_inlier_ratio, camera=camera, precision=args.precision,
-                    refine=args.refine, lens=args.camera)
-    results = []
     show = len(queries) > 1 and sys.stderr.isatty()
-    for q in tqdm(queries, desc="localize", unit="img", disable=not show):
-        results.append(loc.localize(q.path, name=q.name, query=q))
+    if args.server:
+        results, settings, extra = *_on_server(args, queries, show), {"server": args.server, "scene": args.model}
+    else:
+        loc = Localizer(args.model, device=args.device, threshold_px=args.threshold, iterations=args.iterations,
+                        min_inlier_ratio=args.min_inlier_ratio, camera=camera, precision=args.precision,
+                        refine=args.refine, lens=args.camera)
+        bar = tqdm(queries, desc="localize", unit="img", disable=not show)
+        results = list(localize_sequence(loc, bar) if args.sequence else
+                       (loc.localize(q.path, name=q.name, query=q) for q in bar))
+        settings, extra = (args.model, args.threshold, loc.precision, loc.refine), {}
     bad = [r for r in results if r.bad_input]
     if len(bad) == len(results):
         more = f" (and {len(bad) - 1} more images failed the same way or similarly)" if len(bad) > 1 else ""
@@ -95,15 +116,58 @@ def run(args) -> int:
         print(f"sceneloc: warning: {r.reason}", file=sys.stderr)
     n_ok = sum(r.ok for r in results)
     if args.out:
-        text = json.dumps(to_json(results, args.model, args.threshold, loc.precision, loc.refine), indent=1) + "\n" if fmt == "json" else \
+        text = json.dumps({**to_json(results, *settings), **extra}, indent=1) + "\n" if fmt == "json" else \
             "".join(line + "\n" for line in txt_lines(results))
         write_text_atomic(args.out, text)
         print(f"localized {n_ok}/{len(results)} images -> {args.out}")
     elif args.format == "json":
-        print(json.dumps(to_json(results, args.model, args.threshold, loc.precision, loc.refine), indent=1))
+        print(json.dumps({**to_json(results, *settings), **extra}, indent=1))
     elif args.format == "txt":
         print("\n".join(txt_lines(results)))
     else:
         print(table(results))
         print(f"localized {n_ok}/{len(results)} images")
+    if args.sequence:
+        used, fell = sum(r.prior_used for r in results), sum(r.fallback for r in results)
+        print(f"sequence: {used} of {len(results)} frames from the motion prior, {fell} fell back to full "
+              f"relocalization", file=sys.stderr)
     return 0
+
+
+def _on_server(args, queries, show: bool) -> tuple[list[LocalizationResult], tuple]:
+    """Each image through a running service (sceneloc.client): the results, and the service's settings as
+    (model, threshold_px_at_640, precision, refine). An image the service refuses (400, 413, 422) becomes a
+    failed result with the service's reason, as a bad image does here; other errors end the command."""
+    changed = [k for k, v in _LOCAL_ONLY.items() if getattr(args, k) != v]
+    if changed:
+        raise InputError(f"--server: {', '.join('--' + k.replace('_', '-') for k in changed)} cannot be set here "
+                         f"(the service's own settings hold: see sceneloc serve --help)")
+    if args.intrinsics and len(args.intrinsics.split(",")) > 4:
+        raise InputError("--server: --intrinsics with distortion coefficients cannot be sent; undistort the images "
+                         "first, or give fx,fy,cx,cy")
+    # imported here: httpx is part of the optional serve extra, which no other use of this command needs
+    try:
+        from sceneloc.client import Client, ServiceError
+    except ImportError as e:
+        raise InputError(f"--server needs httpx ({e.name} is missing): pip install -e \".[serve]\"") from None
+    intrinsics = [float(v) for v in args.intrinsics.split(",")] if args.intrinsics else None
+    session = f"cli-{uuid.uuid4().hex[:12]}" if args.sequence else None
+    results, meta = [], {"model": args.model, "threshold_px_at_640": None, "precision": None, "refine": None}
+    with Client(args.server, token=args.token) as client:
+        for q in tqdm(queries, desc="localize", unit="img", disable=not show):
+            try:
+                answer = client.localize(q.path, scene=args.model, session=session, intrinsics=intrinsics,
+                                         focal=args.focal, name=q.name)
+            except ServiceError as e:
+                if e.status not in (400, 413, 422):
+                    raise
+                results.append(LocalizationResult(q.name, "failed", e.message, bad_input=True))
+                continue
+            except InputError as e:  # the file could not be read here
+                results.append(LocalizationResult(q.name, "failed", str(e), bad_input=True))
+                continue
+            meta = {k: answer.get(k) for k in meta}
+            results.append(LocalizationResult.from_dict(answer["results"][0]))
+        if session and any(not r.bad_input for r in results):
+            client.close_session(session, scene=args.model)
+    return results, tuple(meta.values())

@@ -8,6 +8,7 @@ Output files: :mod:`sceneloc.localization.output`.
 from __future__ import annotations
 
 import math
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -17,12 +18,27 @@ import cv2
 import numpy as np
 
 from sceneloc.errors import InputError
-from sceneloc.geometry import camera_center, invert_rigid, quat_wxyz_from_matrix
+from sceneloc.geometry import (
+    camera_center,
+    invert_rigid,
+    make_rigid,
+    matrix_from_quat_wxyz,
+    pose_error,
+    quat_wxyz_from_matrix,
+)
 from sceneloc.localization import pnp
 from sceneloc.localization.keyframes import confident, refine_pose
 from sceneloc.localization.lens import LENS_MODES, map_cameras
-from sceneloc.localization.pnp import ROBUST_SCALE, PnPResult, inlier_spread, refine_lm, refine_robust, solve_pose
-from sceneloc.localization.queries import CameraOption, Query, prepare_query
+from sceneloc.localization.pnp import (
+    ROBUST_SCALE,
+    PnPResult,
+    inlier_spread,
+    refine_lm,
+    refine_robust,
+    solve_from_prior,
+    solve_pose,
+)
+from sceneloc.localization.queries import CameraOption, DecodedImage, Query, prepare_query
 from sceneloc.network import int8
 from sceneloc.network.keyframes import detect, orb
 from sceneloc.network.model_file import load_model
@@ -39,6 +55,12 @@ DEFAULT_MIN_INLIER_RATIO = 0.05
 MIN_SPREAD_SCALES = 0.01  # inlier points spanning less than 1% of the scene radius cannot fix a pose
 PRECISIONS = ("auto", "int8", "fp32")  # of the encoder at query time (Localizer)
 REFINEMENTS = ("auto", "keyframes", "none")  # the last step of a query (Localizer)
+# A pose found from a motion prior (Localizer.localize's prior_cam_from_world) stands only this close to the prior:
+# farther, the prior disagrees with the image and the query falls back to full relocalization. Frames of one camera
+# a second apart move well under this; the keyframe gate (40 px at 640) already keeps the pose near the prior, this
+# is the second guard for the network-only path, whose LM may slide to another minimum
+PRIOR_MAX_SHIFT_SCALES = 0.25  # of the scene radius
+PRIOR_MAX_ROTATION_RAD = math.radians(30.0)
 
 
 def threshold_for_width(threshold_px_640: float, width: int) -> float:
@@ -75,6 +97,8 @@ class LocalizationResult:
     time_ms_keyframes: float = 0.0
     bad_input: bool = False  # failed because of the input (unreadable file, unusable intrinsics)
     lens: dict | None = None  # the lens the photo was undistorted with (then width, height, K are the undistorted's)
+    prior_used: bool = False  # the pose came from a motion prior (Localizer.localize's prior_cam_from_world)
+    fallback: bool = False  # a prior was given but disagreed with the image: full relocalization ran instead
 
     @property
     def ok(self) -> bool:
@@ -110,8 +134,33 @@ class LocalizationResult:
              "time_ms": round(self.time_ms, 3), "time_ms_network": round(self.time_ms_network, 3),
              "time_ms_ransac": round(self.time_ms_ransac, 3),
              "refinement": self.refinement or None, "keyframe_mode": self.keyframe_mode or None,
-             "keyframe_inliers": self.keyframe_inliers, "time_ms_keyframes": round(self.time_ms_keyframes, 3)}
+             "keyframe_inliers": self.keyframe_inliers, "time_ms_keyframes": round(self.time_ms_keyframes, 3),
+             "prior_used": self.prior_used, "fallback": self.fallback}
         return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> LocalizationResult:
+        """A result back from its JSON form (:meth:`to_dict`), as a service's answer carries it."""
+        cam_from_world = None
+        if d.get("cam_from_world"):
+            cam_from_world = make_rigid(matrix_from_quat_wxyz(np.asarray(d["cam_from_world"]["quat_wxyz"], float)),
+                                        np.asarray(d["cam_from_world"]["t"], float))
+        intr = d.get("intrinsics")
+        K = None if not intr else np.array([[intr["fx"], 0, intr["cx"]], [0, intr["fy"], intr["cy"]], [0, 0, 1.0]])
+
+        def num(key: str) -> float:
+            v = d.get(key)
+            return float("nan") if v is None else float(v)
+
+        return cls(d["image"], d["status"], d.get("reason", ""), cam_from_world, width=int(d.get("width", 0)),
+                   height=int(d.get("height", 0)), K=K, intrinsics_source=intr["source"] if intr else "",
+                   inliers=int(d.get("inliers", 0)), points=int(d.get("points", 0)),
+                   reprojection_error_px=num("reprojection_error_px"), threshold_px=num("threshold_px"),
+                   time_ms=float(d.get("time_ms", 0.0)), time_ms_network=float(d.get("time_ms_network", 0.0)),
+                   time_ms_ransac=float(d.get("time_ms_ransac", 0.0)), refinement=d.get("refinement") or "",
+                   keyframe_inliers=int(d.get("keyframe_inliers", 0)), keyframe_mode=d.get("keyframe_mode") or "",
+                   time_ms_keyframes=float(d.get("time_ms_keyframes", 0.0)), lens=d.get("lens"),
+                   prior_used=bool(d.get("prior_used", False)), fallback=bool(d.get("fallback", False)))
 
 
 def _num(x: float) -> float | None:
@@ -145,7 +194,7 @@ class Localizer:
             raise InputError(f"camera {lens!r}: must be one of {', '.join(LENS_MODES)}")
         self.lens = lens
         self.map_cameras = map_cameras(self.model.meta)
-        self._orb = None
+        self._local = threading.local()  # an ORB detector per thread: a service runs queries in several
         self.threshold_px = float(threshold_px)
         self.iterations = iterations or pnp.DEFAULT_ITERATIONS
         self.min_inliers = pnp.DEFAULT_MIN_INLIERS if min_inliers is None else min_inliers
@@ -155,28 +204,74 @@ class Localizer:
         self._scale = float(self.model.net.scale)
         self._scene_cache: dict = {}
 
-    def localize(self, image: str | Path | np.ndarray, K: np.ndarray | None = None, name: str | None = None,
-                 query: Query | None = None) -> LocalizationResult:
-        """Localize one image (a path or an RGB uint8 array). Bad input gives a failed result, not an exception."""
+    def localize(self, image: str | Path | np.ndarray | DecodedImage, K: np.ndarray | None = None,
+                 name: str | None = None, query: Query | None = None,
+                 prior_cam_from_world: np.ndarray | None = None) -> LocalizationResult:
+        """Localize one image (a path, an RGB uint8 array or a :class:`DecodedImage`). Bad input gives a failed
+        result, not an exception.
+
+        ``prior_cam_from_world`` is a motion prior (where the camera is expected: :mod:`sceneloc.localization.tracking`
+        predicts it from a camera's last poses). With keyframes, the keyframes near it are matched first, gated by
+        it, and where they give a confident pose near the prior the network does not run at all; without
+        keyframes, the prior is RANSAC's one hypothesis, refined on the network's cells within the threshold of it.
+        Where the prior disagrees with the image the query runs as without one (``fallback``); ``prior_used`` says
+        the pose came from the prior. Several threads may call this at once (the service does).
+        """
         t0 = time.perf_counter()
         try:
             q = prepare_query(image, self.camera, self.model.K, self.model.train_size, K=K, name=name, query=query,
                               cache=self._scene_cache, cameras=self.map_cameras, lens=self.lens)
         except InputError as e:
-            name = name or ("<array>" if isinstance(image, np.ndarray) else str(image))
+            name = name or ("<array>" if isinstance(image, (np.ndarray, DecodedImage)) else str(image))
             return LocalizationResult(name, "failed", str(e), time_ms=1000 * (time.perf_counter() - t0), bad_input=True)
         with one_blas_thread():  # numpy's idle BLAS threads would spin on the cores torch needs
-            res = self._solve(q.rgb, q.K, q.intrinsics_source, q.name, t0)
+            res = self._solve(q.rgb, q.K, q.intrinsics_source, q.name, t0, prior_cam_from_world)
         res.lens = q.lens
         return res
 
-    def _solve(self, rgb: np.ndarray, K: np.ndarray, source: str, name: str, t0: float) -> LocalizationResult:
+    def _orb_detector(self):
+        orb_ = getattr(self._local, "orb", None)
+        if orb_ is None:
+            # the keyframes' scales and corner count: fewer corners were faster but less precise (docs/method.md, "Figures behind the code")
+            orb_ = self._local.orb = orb(levels=self.model.keyframes.orb_levels)
+        return orb_
+
+    def _near_prior(self, cam_from_world: np.ndarray, prior_cam_from_world: np.ndarray) -> bool:
+        dt, dr = pose_error(cam_from_world, prior_cam_from_world)
+        return dt <= PRIOR_MAX_SHIFT_SCALES * self._scale and dr <= PRIOR_MAX_ROTATION_RAD
+
+    def _solve(self, rgb: np.ndarray, K: np.ndarray, source: str, name: str, t0: float,
+               prior: np.ndarray | None = None) -> LocalizationResult:
         h, w = rgb.shape[:2]
         use_kf = self.refine == "keyframes"
+        thr = threshold_for_width(self.threshold_px, w)
+        gray = corners = None
+        t_tracking = 0.0
+        if prior is not None and use_kf:
+            t = time.perf_counter()
+            gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
+            corners = detect(gray, self._orb_detector())
+            # no descriptor: where the keyframes near the prior fail, full relocalization does the retrieval
+            kr = refine_pose(self.model.keyframes, gray, K, prior, None, corners=corners)
+            t_tracking = 1000 * (time.perf_counter() - t)
+            if confident(kr) and not self._too_far(kr.cam_from_world) and self._near_prior(kr.cam_from_world, prior):
+                return LocalizationResult(name, "ok", "", kr.cam_from_world, w, h, K, source, threshold_px=thr,
+                                          time_ms=1000 * (time.perf_counter() - t0), refinement="keyframes",
+                                          keyframe_mode=kr.mode, keyframe_inliers=kr.num_inliers,
+                                          time_ms_keyframes=t_tracking, prior_used=True)
         t1 = time.perf_counter()
         xyz, uv, gem_c = predict_query(self.model, rgb, K, int8=self.precision == "int8", descriptor=use_kf)
         t2 = time.perf_counter()
-        thr = threshold_for_width(self.threshold_px, w)
+        if prior is not None and not use_kf:
+            r = solve_from_prior(uv, xyz, K, prior, threshold_px=thr, min_inliers=self.min_inliers,
+                                 min_inlier_ratio=self.min_inlier_ratio)
+            if r.ok and not self._implausible(r, xyz) and self._near_prior(r.cam_from_world, prior):
+                t3 = time.perf_counter()
+                return LocalizationResult(name, "ok", "", r.cam_from_world, w, h, K, source, r.num_inliers,
+                                          r.num_points, r.median_reprojection_error_px, thr,
+                                          time_ms=1000 * (t3 - t0), time_ms_network=1000 * (t2 - t1),
+                                          time_ms_ransac=1000 * (t3 - t2), prior_used=True)
+            # the failed try counts as RANSAC time (t2 stays where the network ended)
         # with keyframes the network's pose is only their prior: its LM rounds (2 ms) are skipped and its robust
         # polish (7 ms) waits until they fail
         r = solve_pose(uv, xyz, K, threshold_px=thr, iterations=self.iterations, min_inliers=self.min_inliers,
@@ -185,7 +280,8 @@ class Localizer:
         t3 = time.perf_counter()
         res = LocalizationResult(name, "ok" if r.ok else "failed", r.reason, r.cam_from_world, w, h, K, source,
                                  r.num_inliers, r.num_points, r.median_reprojection_error_px, thr,
-                                 time_ms_network=1000 * (t2 - t1), time_ms_ransac=1000 * (t3 - t2))
+                                 time_ms_network=1000 * (t2 - t1), time_ms_ransac=1000 * (t3 - t2),
+                                 fallback=prior is not None)
         if res.ok:
             res.reason = self._implausible(r, xyz)
             if res.reason:
@@ -204,13 +300,15 @@ class Localizer:
                     polished.append(res.cam_from_world)
                 return polished[0]
 
-            if not self._refine_with_keyframes(res, rgb, gem_c, polish_network_pose) and res.ok:
+            if not self._refine_with_keyframes(res, rgb, gem_c, polish_network_pose, gray, corners) and res.ok:
                 polish_network_pose()  # the network's pose stands
+            res.time_ms_keyframes += t_tracking  # the keyframes near the prior were matched too
         res.time_ms = 1000 * (time.perf_counter() - t0)
         return res
 
     def _refine_with_keyframes(self, res: LocalizationResult, rgb: np.ndarray, gem_c: np.ndarray,
-                               polish_network_pose: Callable[[], np.ndarray]) -> bool:
+                               polish_network_pose: Callable[[], np.ndarray], gray: np.ndarray | None = None,
+                               corners: tuple[np.ndarray, np.ndarray] | None = None) -> bool:
         """Replace the network's pose by one from ORB matches with keyframes, or find one where it failed;
         False where the keyframes gave no pose.
 
@@ -221,11 +319,9 @@ class Localizer:
         polished one 217-233 with 72-76.
         """
         t = time.perf_counter()
-        if self._orb is None:
-            # the keyframes' scales and corner count: fewer corners were faster but less precise (docs/method.md, "Figures behind the code")
-            self._orb = orb(levels=self.model.keyframes.orb_levels)
-        gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
-        corners = detect(gray, self._orb)
+        if corners is None:
+            gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
+            corners = detect(gray, self._orb_detector())
         kr = refine_pose(self.model.keyframes, gray, res.K, res.cam_from_world if res.ok else None, gem_c,
                          corners=corners)
         t_polish = res.time_ms_ransac

@@ -144,13 +144,24 @@ def solve_pose(uv_n2: np.ndarray, xyz_n3: np.ndarray, K: np.ndarray, threshold_p
             cam_from_world, err, inliers = refine_robust(cam_from_world, uv, xyz, inliers, K, threshold_px,
                                                          robust_scale, err)
     t_refine = 1000 * (time.perf_counter() - t1)
+    return _checked(cam_from_world, idx, err, inliers, n, xyz, threshold_px, need, min_inlier_ratio, min_spread,
+                    t_ransac, t_refine)
+
+
+def _checked(cam_from_world: np.ndarray, idx: np.ndarray, err: np.ndarray, inliers: np.ndarray, n: int,
+             xyz: np.ndarray, threshold_px: float, need: int, min_inlier_ratio: float, min_spread: float,
+             t_ransac: float = 0.0, t_refine: float = 0.0) -> PnPResult:
+    """A pose's PnPResult over all ``n`` correspondences (``idx``: the valid ones, which ``err``, ``inliers`` and
+    ``xyz`` index), failed with the reason where it is not rigid or its inliers are too few or degenerate."""
+    none = np.zeros(n, bool)
     errors = np.full(n, np.inf)
     errors[idx] = err
     mask = none.copy()
     mask[idx] = inliers
     result = PnPResult(True, "", cam_from_world, mask, n, errors, t_ransac, t_refine)
     if not is_rigid(cam_from_world):
-        return failed("the pose is not a finite rigid transform", t_ransac, t_refine)
+        return PnPResult(False, "the pose is not a finite rigid transform", None, none, n, np.full(n, np.inf),
+                         t_ransac, t_refine)
     if result.num_inliers < need:
         result.ok, result.cam_from_world = False, None
         result.reason = f"only {result.num_inliers} inliers within {threshold_px:.3g} px (need {need})"
@@ -169,6 +180,35 @@ def solve_pose(uv_n2: np.ndarray, xyz_n3: np.ndarray, K: np.ndarray, threshold_p
         result.reason = (f"degenerate inliers: the {result.num_inliers} inlier points span only {100 * spread:.1f} cm "
                          f"at {depth:.2f} m")
     return result
+
+
+def solve_from_prior(uv_n2: np.ndarray, xyz_n3: np.ndarray, K: np.ndarray, prior_cam_from_world: np.ndarray,
+                     threshold_px: float = 10.0, min_inliers: int = DEFAULT_MIN_INLIERS,
+                     min_spread: float = DEFAULT_MIN_SPREAD, min_inlier_ratio: float = 0.0,
+                     robust_scale: float = ROBUST_SCALE) -> PnPResult:
+    """:func:`solve_pose` with the prior pose as its one hypothesis instead of RANSAC's: the correspondences
+    within ``threshold_px`` of the prior are its inliers, LM and the Cauchy step refine it, and the same checks
+    decide. A prior far from the truth leaves too few inliers and fails; the caller then runs RANSAC."""
+    uv_n2 = np.asarray(uv_n2, dtype=np.float64).reshape(-1, 2)
+    xyz_n3 = np.asarray(xyz_n3, dtype=np.float64).reshape(-1, 3)
+    K = np.asarray(K, dtype=np.float64)
+    n = uv_n2.shape[0]
+    need = max(min_inliers, 4)
+    valid = np.isfinite(uv_n2).all(1) & np.isfinite(xyz_n3).all(1)
+    idx = np.flatnonzero(valid)
+    uv, xyz = uv_n2[idx], xyz_n3[idx]
+    t0 = time.perf_counter()
+    err = reprojection_errors(uv, xyz, K, prior_cam_from_world)
+    inliers = err < threshold_px
+    if inliers.sum() < need:
+        return PnPResult(False, f"only {int(inliers.sum())} correspondences within {threshold_px:.3g} px of the prior "
+                         f"(need {need})", None, np.zeros(n, bool), n, np.full(n, np.inf))
+    cam_from_world, err, inliers = refine_lm(prior_cam_from_world, uv, xyz, inliers, K, threshold_px, err)
+    if robust_scale > 0 and inliers.sum() >= 4:
+        cam_from_world, err, inliers = refine_robust(cam_from_world, uv, xyz, inliers, K, threshold_px, robust_scale,
+                                                     err)
+    return _checked(cam_from_world, idx, err, inliers, n, xyz, threshold_px, need, min_inlier_ratio, min_spread,
+                    0.0, 1000 * (time.perf_counter() - t0))
 
 
 def refine_lm(cam_from_world: np.ndarray, uv_n2: np.ndarray, xyz_n3: np.ndarray, inliers_n: np.ndarray, K: np.ndarray,

@@ -195,20 +195,33 @@ def read_image(path: Path) -> tuple[np.ndarray, float | None]:
     """RGB uint8 and the EXIF focal length in pixels (None without one). EXIF orientation is applied."""
     if not path.is_file():
         raise InputError(f"{path}: no such image file")
-    exif = None
     if hasattr(cv2, "imreadWithMetadata"):
         img, types, meta = cv2.imreadWithMetadata(str(path), cv2.IMREAD_COLOR)
-        for t, m in zip(list(types) if types is not None else [], meta or []):
-            if t == cv2.IMAGE_METADATA_EXIF:
-                exif = bytes(np.asarray(m).ravel())
     else:  # older OpenCV: no metadata
-        img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        img, types, meta = cv2.imread(str(path), cv2.IMREAD_COLOR), None, None
     if img is None or img.size == 0:
         raise InputError(f"{path}: cannot read image (empty, damaged or not an image)")
-    h, w = img.shape[:2]
-    focal = exif_focal_px(exif, w, h) if exif else None
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB), focal
+    return rgb_and_exif_focal(img, types, meta)
 
+
+def rgb_and_exif_focal(bgr: np.ndarray, types, meta) -> tuple[np.ndarray, float | None]:
+    """RGB and the EXIF focal length in pixels (or None) from OpenCV's ``im*WithMetadata`` output."""
+    exif = None
+    for t, m in zip(list(types) if types is not None else [], meta or []):
+        if t == cv2.IMAGE_METADATA_EXIF:
+            exif = bytes(np.asarray(m).ravel())
+    h, w = bgr.shape[:2]
+    focal = exif_focal_px(exif, w, h) if exif else None
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), focal
+
+
+@dataclass
+class DecodedImage:
+    """An image already decoded (an upload: :func:`sceneloc.localization.uploads.decode_image`), with the focal
+    length its EXIF gave (pixels, None without one): intrinsics come from it as from an image file's."""
+
+    rgb: np.ndarray  # (h, w, 3) uint8
+    exif_focal_px: float | None = None
 
 
 @dataclass
@@ -224,11 +237,11 @@ class PreparedQuery:
     lens: dict | None = None  # the lens the photo was undistorted with (lens.lens_record); None: as read
 
 
-def prepare_query(image: str | Path | np.ndarray, camera: CameraOption, model_K: np.ndarray,
+def prepare_query(image: str | Path | np.ndarray | DecodedImage, camera: CameraOption, model_K: np.ndarray,
                   model_size: tuple[int, int], K: np.ndarray | None = None, name: str | None = None,
                   query: Query | None = None, cache: dict | None = None, cameras: Sequence[MapCamera] = (),
                   lens: str = "auto") -> PreparedQuery:
-    """The one step from an image (a path or an RGB uint8 array) to pixels and checked intrinsics.
+    """The one step from an image (a path, an RGB uint8 array or a decoded upload) to pixels and checked intrinsics.
 
     Intrinsics, first found first: ``K`` from the caller, the command line (``camera``; with distortion
     coefficients the photo is undistorted by OpenCV), the map's camera (``cameras``, from the model file) where
@@ -238,9 +251,11 @@ def prepare_query(image: str | Path | np.ndarray, camera: CameraOption, model_K:
     calibration come before EXIF: EXIF gives the nominal lens focal length only. InputError on bad input.
     """
     if name is None:
-        name = "<array>" if isinstance(image, np.ndarray) else str(image)
+        name = "<array>" if isinstance(image, (np.ndarray, DecodedImage)) else str(image)
     if isinstance(image, np.ndarray):
         rgb, exif_focal = _check_array(image), None
+    elif isinstance(image, DecodedImage):
+        rgb, exif_focal = _check_array(image.rgb), image.exif_focal_px
     else:
         if query is None:  # a frame of a 7-Scenes scene gets that scene's intrinsics
             query = _query_for_file(name, Path(image), {} if cache is None else cache)

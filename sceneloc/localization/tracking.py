@@ -1,0 +1,83 @@
+"""Tracking: consecutive frames of one camera, each localized with a motion prior from the last poses.
+
+Frames of a video or an AR session are close together, so the camera's last confident poses predict the next
+one (constant velocity: the last frame-to-frame motion applied once more). :meth:`Localizer.localize` takes that
+prediction as ``prior_cam_from_world``: with keyframes it matches the keyframes near the prediction first and
+skips the network where they agree; without, the prediction is RANSAC's one hypothesis. Where the prior disagrees
+with the image it falls back to full relocalization and says so (``fallback``). A :class:`Track` is one camera's
+state; ``sceneloc localize --sequence`` runs one over a folder of frames, the service one per session
+(:mod:`sceneloc.serve.sessions`).
+"""
+from __future__ import annotations
+
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from sceneloc.geometry import invert_rigid
+from sceneloc.localization.localizer import LocalizationResult, Localizer
+from sceneloc.localization.queries import DecodedImage, Query
+
+# after this many frames in a row without a pose the last one is too old to predict from: relocalize from scratch
+MAX_MISSES = 3
+
+
+@dataclass
+class Track:
+    """One camera's recent poses and the prior they give for its next frame.
+
+    ``history`` holds the last (at most two) cam_from_world of consecutive localized frames; a failed frame
+    drops the velocity (the gap is unknown) and after ``max_misses`` failures in a row the track is lost.
+    A pose that came from full relocalization after a disagreeing prior (``fallback``) starts the track anew:
+    the camera jumped, so the old velocity says nothing.
+    """
+
+    max_misses: int = MAX_MISSES
+    history: list[np.ndarray] = field(default_factory=list)
+    misses: int = 0
+    frames: int = 0
+
+    def predict(self) -> np.ndarray | None:
+        """cam_from_world expected for the next frame, or None when there is nothing to predict from."""
+        if not self.history:
+            return None
+        last = self.history[-1]
+        if len(self.history) < 2:
+            return last.copy()
+        # constant velocity: motion = last * prev^-1 (world frame of the previous camera to the last's), once more
+        motion = last @ invert_rigid(self.history[-2])
+        return motion @ last
+
+    def update(self, result: LocalizationResult) -> None:
+        """Take a frame's outcome into the track."""
+        self.frames += 1
+        if not result.ok or result.cam_from_world is None:
+            self.misses += 1
+            self.history = [] if self.misses >= self.max_misses else self.history[-1:]
+            return
+        self.misses = 0
+        self.history = [result.cam_from_world] if result.fallback else [*self.history[-1:], result.cam_from_world]
+
+    def reset(self) -> None:
+        self.history, self.misses = [], 0
+
+    def localize(self, localizer: Localizer, image: str | Path | np.ndarray | DecodedImage,
+                 K: np.ndarray | None = None, name: str | None = None, query: Query | None = None,
+                 use_prior: bool = True) -> LocalizationResult:
+        """Localize the camera's next frame with the track's prior (none with ``use_prior=False``: the same
+        bookkeeping, for comparisons), then update the track. Bad input leaves the track as it was."""
+        prior = self.predict() if use_prior else None
+        res = localizer.localize(image, K=K, name=name, query=query, prior_cam_from_world=prior)
+        if not res.bad_input:
+            self.update(res)
+        return res
+
+
+def localize_sequence(localizer: Localizer, queries: Iterable[Query], use_prior: bool = True,
+                      max_misses: int = MAX_MISSES) -> Iterator[LocalizationResult]:
+    """Localize consecutive frames of one camera in the order given, each with the prior of the ones before."""
+    track = Track(max_misses=max_misses)
+    for q in queries:
+        yield track.localize(localizer, q.path, name=q.name, query=q, use_prior=use_prior)
