@@ -6,8 +6,8 @@ from pathlib import Path
 
 PACKAGE = Path(__file__).resolve().parents[1] / "sceneloc"
 
-# cli -> benchmark -> training / localization -> network / mapping -> scenes -> foundations (CONTRIBUTING.md)
-LAYERS = {"cli": 5, "benchmark": 4, "training": 3, "localization": 3, "network": 2, "mapping": 2, "scenes": 1}
+# cli -> benchmark / serve -> training / localization -> network / mapping -> scenes -> foundations (CONTRIBUTING.md)
+LAYERS = {"cli": 5, "benchmark": 4, "serve": 4, "training": 3, "localization": 3, "network": 2, "mapping": 2, "scenes": 1}
 FOUNDATIONS = 0  # errors, files, geometry, runtime and the package itself
 
 

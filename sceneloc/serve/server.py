@@ -1,0 +1,66 @@
+"""``sceneloc serve``: load the scenes, size the worker threads to the cores, run uvicorn."""
+from __future__ import annotations
+
+import socket
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+import uvicorn
+from threadpoolctl import threadpool_limits
+
+from sceneloc.runtime import cpu_threads
+from sceneloc.serve.app import create_app
+from sceneloc.serve.config import ServeConfig
+from sceneloc.serve.scenes import Scene, load_scenes
+
+
+@dataclass
+class Service:
+    """A ready service: its scenes, its uvicorn server, and how it uses the cores."""
+
+    scenes: dict[str, Scene]
+    server: uvicorn.Server
+    workers: int
+    threads_per_worker: int
+
+    def run(self, sock: socket.socket | None = None) -> None:
+        """Serve until interrupted (or ``server.should_exit``); ``sock``: an already bound socket."""
+        self.server.run(sockets=[sock] if sock is not None else None)
+
+
+def plan_threads(config: ServeConfig) -> tuple[int, int]:
+    """(workers, torch threads per worker) with workers x threads <= cores where the flags leave it open."""
+    cores = cpu_threads()
+    workers = config.workers or cores
+    threads = config.threads or max(1, cores // workers)
+    return workers, threads
+
+
+def build_service(model_or_dir: str | Path, config: ServeConfig) -> Service:
+    """Load every scene (InputError on a bad model file), set the thread counts, make the app and its server."""
+    config.check()
+    workers, threads = plan_threads(config)
+    # one pool size for the process: every worker thread's torch calls get ``threads`` OpenMP threads
+    torch.set_num_threads(threads)
+    # numpy's and OpenCV's OpenBLAS on one thread for good: the localizer limits it per query too, but with several
+    # workers one query's limit would end while another runs (docs/experiments/2026-12-18_one-blas-thread.md)
+    threadpool_limits(1, user_api="blas")
+    scenes = load_scenes(model_or_dir, device=config.device, precision=config.precision, refine=config.refine,
+                         threshold_px=config.threshold)
+    app = create_app(scenes, config, workers, threads)
+    uv = uvicorn.Config(app, host=config.host, port=config.port, limit_concurrency=config.max_connections,
+                        access_log=config.access_log, log_level="info", server_header=False)
+    return Service(scenes, uvicorn.Server(uv), workers, threads)
+
+
+def announce(service: Service, config: ServeConfig, out=sys.stderr) -> None:
+    names = ", ".join(f"{s.name} ({s.localizer.refine}, {s.localizer.precision})" for s in service.scenes.values())
+    auth = "bearer token required" if config.token else "no token (anyone who can connect may query)"
+    print(f"sceneloc serve: {len(service.scenes)} scene(s): {names}; {service.workers} worker(s) x "
+          f"{service.threads_per_worker} torch thread(s); {auth}; http://{config.host}:{config.port}/docs",
+          file=out, flush=True)
+    if service.workers * service.threads_per_worker > cpu_threads():
+        print(f"sceneloc serve: warning: {service.workers} workers x {service.threads_per_worker} threads is more "
+              f"than the {cpu_threads()} cores: queries will slow each other down", file=out)
