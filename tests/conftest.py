@@ -24,3 +24,27 @@ def tiny_scene(tmp_path_factory) -> Path:
 
     return synth_scene(tmp_path_factory.mktemp("synth") / "room", frames=30, train_seqs=2, test_seqs=1,
                        width=160, height=120, seed=3, progress=False)
+
+
+@pytest.fixture(scope="session")
+def kf_scene(tmp_path_factory) -> Path:
+    """A synthetic room at 320x240 (2 train + 1 test sequences of 20 frames), for keyframes: ORB's 31-px patches
+    need more than the 160x120 of ``tiny_scene``."""
+    from sceneloc.scenes.synthetic import synth_scene
+
+    return synth_scene(tmp_path_factory.mktemp("kf") / "room", frames=20, train_seqs=2, test_seqs=1,
+                       width=320, height=240, seed=1, progress=False)
+
+
+@pytest.fixture(scope="session")
+def small_model(tiny_scene, tmp_path_factory) -> Path:
+    """A small network fitted to the tiny scene (helpers.train_small_model), trained once for every test module."""
+    import torch
+    from helpers import train_small_model
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # small convolutions: one thread is faster than two on shared cores
+    try:
+        return train_small_model(tiny_scene, tmp_path_factory.mktemp("model") / "small.pt")
+    finally:
+        torch.set_num_threads(threads)

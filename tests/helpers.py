@@ -1,8 +1,15 @@
-"""Checks several test modules share (importable as ``helpers``: pytest puts tests/ on the path for its conftest)."""
+"""Checks and models several test modules share (importable as ``helpers``: pytest puts tests/ on the path for its
+conftest)."""
+from pathlib import Path
+
 import numpy as np
 import torch
 
+from sceneloc.geometry import backproject_depth
+from sceneloc.network.model import OUTPUT_STRIDE, SceneCoordNet, to_network_input
+from sceneloc.network.model_file import save_model
 from sceneloc.network.predict import predict_coords
+from sceneloc.scenes.sevenscenes import load_scene
 from sceneloc.training.losses import angle_error_px
 
 
@@ -19,3 +26,34 @@ def median_angle_error(model, scene, frames) -> float:
                            torch.full((n,), float(scene.K[0, 0])))
         errs.append(e.numpy())
     return float(np.median(np.concatenate(errs)))
+
+
+def train_small_model(scene_root: Path, path: Path, iterations: int = 1200, seed: int = 0) -> Path:
+    """A small network fitted to the scene's depth (L1 on world points), independent of sceneloc.training.trainer,
+    so that these tests check localization, not the trainer. About a minute on 2 busy cores."""
+    torch.manual_seed(seed)
+    scene = load_scene(scene_root)
+    s = OUTPUT_STRIDE
+    x = torch.stack([to_network_input(scene.load_color(f))[0] for f in scene.train])
+    y = torch.from_numpy(np.stack([backproject_depth(scene.load_depth(f), scene.K, f.world_from_cam)[s // 2::s, s // 2::s]
+                                   for f in scene.train])).float().permute(0, 3, 1, 2)
+    pts = y.permute(0, 2, 3, 1).reshape(-1, 3)
+    pts = pts[torch.isfinite(pts).all(1)]
+    center = pts.median(0).values
+    arch = {"encoder_width": 8, "channels": 64, "head_hidden": 64}
+    net = SceneCoordNet(center=center.tolist(), scale=float((pts - center).norm(dim=1).mean()), **arch)
+    opt = torch.optim.AdamW(net.parameters(), 5e-3)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, 5e-3, total_steps=iterations)
+    rng = np.random.default_rng(seed)
+    net.train()
+    for _ in range(iterations):
+        b = rng.choice(len(x), 8, replace=False)
+        valid = torch.isfinite(y[b]).all(1)
+        loss = (net(x[b]) - torch.nan_to_num(y[b])).norm(dim=1)[valid].mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        sched.step()
+    meta = {"arch": arch, "train_size": [scene.width, scene.height], "K": scene.K.tolist(), "scene": str(scene_root)}
+    save_model(path, net.eval(), meta)
+    return path

@@ -70,7 +70,7 @@ def _jpeg_header(data: bytes, name: str) -> ImageHeader:
     EXIF thumbnail included, are skipped whole)."""
     pos, size, n = 2, None, len(data)
     while True:
-        if pos + 4 > n:
+        if pos + 2 > n:
             raise UploadError("truncated", f"{name}: truncated JPEG (ends inside its headers)")
         if data[pos] != 0xFF:
             raise UploadError("not_an_image", f"{name}: damaged JPEG (no marker at byte {pos})")
@@ -83,6 +83,8 @@ def _jpeg_header(data: bytes, name: str) -> ImageHeader:
             continue
         if marker == 0xD9:
             raise UploadError("not_an_image", f"{name}: JPEG ends before its image data")
+        if pos + 4 > n:
+            raise UploadError("truncated", f"{name}: truncated JPEG (ends inside its headers)")
         (length,) = struct.unpack(">H", data[pos + 2:pos + 4])
         if length < 2:
             raise UploadError("not_an_image", f"{name}: damaged JPEG (segment of length {length})")

@@ -2,7 +2,6 @@
 them, the model file, the CLI."""
 import subprocess
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -18,15 +17,6 @@ from sceneloc.network.model_file import load_model, read_model_payload, save_mod
 from sceneloc.network.predict import resize_for_network
 from sceneloc.scenes.sevenscenes import load_scene
 from sceneloc.training.keyframes import build_keyframes
-
-
-@pytest.fixture(scope="module")
-def kf_scene(tmp_path_factory) -> Path:
-    from sceneloc.scenes.synthetic import synth_scene
-
-    # ORB's 31-px patches need more than the 160x120 of the other tests' scene
-    return synth_scene(tmp_path_factory.mktemp("kf") / "room", frames=20, train_seqs=2, test_seqs=1,
-                       width=320, height=240, seed=1, progress=False)
 
 
 @pytest.fixture(scope="module")

@@ -4,7 +4,6 @@ import pickle
 import struct
 import subprocess
 import sys
-from pathlib import Path
 
 import cv2
 import numpy as np
@@ -23,47 +22,6 @@ from sceneloc.scenes.sevenscenes import load_scene
 
 def run_cli(*args):
     return subprocess.run([sys.executable, "-m", "sceneloc", *map(str, args)], capture_output=True, text=True)
-
-
-def _train_small_model(scene_root: Path, path: Path, iterations: int = 1200, seed: int = 0) -> Path:
-    """A small network fitted to the scene's depth (L1 on world points), independent of sceneloc.training.trainer,
-    so that these tests check localization, not the trainer. About a minute on 2 busy cores."""
-    torch.manual_seed(seed)
-    scene = load_scene(scene_root)
-    s = OUTPUT_STRIDE
-    x = torch.stack([to_network_input(scene.load_color(f))[0] for f in scene.train])
-    y = torch.from_numpy(np.stack([backproject_depth(scene.load_depth(f), scene.K, f.world_from_cam)[s // 2::s, s // 2::s]
-                                   for f in scene.train])).float().permute(0, 3, 1, 2)
-    pts = y.permute(0, 2, 3, 1).reshape(-1, 3)
-    pts = pts[torch.isfinite(pts).all(1)]
-    center = pts.median(0).values
-    arch = {"encoder_width": 8, "channels": 64, "head_hidden": 64}
-    net = SceneCoordNet(center=center.tolist(), scale=float((pts - center).norm(dim=1).mean()), **arch)
-    opt = torch.optim.AdamW(net.parameters(), 5e-3)
-    sched = torch.optim.lr_scheduler.OneCycleLR(opt, 5e-3, total_steps=iterations)
-    rng = np.random.default_rng(seed)
-    net.train()
-    for _ in range(iterations):
-        b = rng.choice(len(x), 8, replace=False)
-        valid = torch.isfinite(y[b]).all(1)
-        loss = (net(x[b]) - torch.nan_to_num(y[b])).norm(dim=1)[valid].mean()
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        sched.step()
-    meta = {"arch": arch, "train_size": [scene.width, scene.height], "K": scene.K.tolist(), "scene": str(scene_root)}
-    save_model(path, net.eval(), meta)
-    return path
-
-
-@pytest.fixture(scope="session")
-def small_model(tiny_scene, tmp_path_factory) -> Path:
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)  # small convolutions: one thread is faster than two on shared cores
-    try:
-        return _train_small_model(tiny_scene, tmp_path_factory.mktemp("model") / "small.pt")
-    finally:
-        torch.set_num_threads(threads)
 
 
 THRESHOLD = "20"  # px at 640 width: 5 px in these 160x120 images, a model this small is coarse

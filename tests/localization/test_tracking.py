@@ -1,0 +1,138 @@
+"""Tracking (sceneloc/localization/tracking.py) and motion priors in the localizer: the prediction, the keyframe
+path that skips the network, the network path that skips RANSAC, and the fallback where a prior disagrees."""
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from sceneloc.cli.main import main as cli_main
+from sceneloc.geometry import intrinsics_matrix, invert_rigid, make_rigid, pose_error
+from sceneloc.localization.localizer import LocalizationResult, Localizer
+from sceneloc.localization.queries import gather_queries
+from sceneloc.localization.tracking import MAX_MISSES, Track, localize_sequence
+from sceneloc.network.model import SceneCoordNet, fuse_conv_bn
+from sceneloc.network.model_file import save_model
+from sceneloc.scenes.sevenscenes import load_scene
+from sceneloc.scenes.synthetic import make_room, make_trajectory, render
+from sceneloc.training.keyframes import build_keyframes
+
+
+def _moved(cam_from_world: np.ndarray, t_m: float, deg: float, axis=(0.6, -0.8, 0.0)) -> np.ndarray:
+    R, _ = cv2.Rodrigues(np.radians(deg) * np.asarray(axis, float))
+    return make_rigid(R, np.array([t_m, -t_m, t_m]) / np.sqrt(3)) @ cam_from_world
+
+
+@pytest.fixture(scope="module")
+def kf_model(kf_scene, tmp_path_factory) -> Path:
+    """An untrained network with keyframes of the room: every pose it gives comes from the keyframes (the network
+    alone finds none), so a tracked frame's pose checks the prior path, and its precision the keyframes' depth."""
+    scene = load_scene(kf_scene)
+    arch = {"encoder_width": 8, "channels": 64, "head_hidden": 64}
+    torch.manual_seed(0)
+    net = SceneCoordNet(center=(0.0, 0.0, 1.0), scale=2.0, **arch).eval()
+    kf = build_keyframes(kf_scene, fuse_conv_bn(net.encoder), scene.K, max_keyframes=20, progress=False)
+    path = tmp_path_factory.mktemp("kf_model") / "kf.pt"
+    save_model(path, net, {"arch": arch, "train_size": [scene.width, scene.height], "K": scene.K.tolist()},
+               keyframes=kf)
+    return path
+
+
+@pytest.fixture(scope="module")
+def video(tmp_path_factory) -> tuple[Path, list[np.ndarray]]:
+    """(folder, cam_from_world of each frame): the first 12 frames of kf_scene's seq-01 lap rendered 10x as densely
+    (200 frames a lap instead of 20: about 2 degrees apart, like video; kf_scene's own frames are 20 cm apart)."""
+    room = make_room(1)  # kf_scene's room (seed 1) and its first sequence's lap (seed 1 * 1000 + 1)
+    K = intrinsics_matrix(262.5, 262.5, 160.0, 120.0)
+    folder = tmp_path_factory.mktemp("video")
+    cam_from_world = [invert_rigid(p) for p in make_trajectory(1001, 200, room)[:12]]
+    for i, T in enumerate(cam_from_world):
+        rgb, _ = render(room, K, T, 320, 240)
+        cv2.imwrite(str(folder / f"frame-{i:06d}.png"), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+    return folder, cam_from_world
+
+
+def _ok(cam_from_world, fallback=False) -> LocalizationResult:
+    return LocalizationResult("f", "ok", cam_from_world=cam_from_world, fallback=fallback)
+
+
+def test_track_predicts_constant_velocity_and_forgets_after_misses():
+    T0 = make_rigid(cv2.Rodrigues(np.array([0.1, 0.2, 0.3]))[0], np.array([0.5, -0.2, 1.0]))
+    step = make_rigid(cv2.Rodrigues(np.array([0.0, 0.02, 0.0]))[0], np.array([0.01, 0.0, 0.03]))
+    track = Track()
+    assert track.predict() is None
+    track.update(_ok(T0))
+    assert np.allclose(track.predict(), T0)  # one pose: no velocity yet
+    track.update(_ok(step @ T0))
+    assert np.allclose(track.predict(), step @ step @ T0)  # the same camera motion once more
+    track.update(LocalizationResult("f", "failed", "x"))
+    assert np.allclose(track.predict(), step @ T0)  # after a miss: the last pose, the gap is unknown
+    for _ in range(MAX_MISSES - 1):
+        track.update(LocalizationResult("f", "failed", "x"))
+    assert track.predict() is None  # lost
+    track.update(_ok(T0))
+    track.update(_ok(step @ T0, fallback=True))  # relocalized after the prior disagreed: a jump, no velocity
+    assert np.allclose(track.predict(), step @ T0)
+
+
+def test_keyframe_model_tracks_a_sequence_without_the_network(kf_model, video, tmp_path):
+    folder, gt = video
+    loc = Localizer(kf_model, device="cpu")
+    queries = gather_queries([str(folder)])
+    results = list(localize_sequence(loc, queries))
+    assert not results[0].prior_used and not results[0].fallback  # nothing to predict from yet
+    tracked = [r for r in results[1:] if r.prior_used]
+    assert len(tracked) >= 0.8 * (len(results) - 1), [(r.status, r.reason, r.fallback) for r in results]
+    for q, r, T in zip(queries, results, gt):
+        assert r.ok, r.reason
+        dt, dr = pose_error(r.cam_from_world, T)
+        assert dt < 0.01 and np.degrees(dr) < 0.5, (q.name, dt, np.degrees(dr))  # keyframes lifted with depth
+        if r.prior_used:
+            # the keyframes near the prior decided: the network never ran
+            assert r.points == 0 and r.time_ms_network == 0 and r.refinement == "keyframes"
+            assert r.keyframe_mode == "prior" and not r.fallback
+
+    # the same offline through the CLI
+    out = tmp_path / "seq.json"
+    assert cli_main(["localize", str(kf_model), str(folder), "--sequence", "--out", str(out),
+                     "--device", "cpu"]) == 0
+    doc = json.loads(out.read_text())
+    assert [r["prior_used"] for r in doc["results"]] == [r.prior_used for r in results]
+
+
+def test_a_disagreeing_prior_falls_back_to_full_relocalization(kf_scene, kf_model):
+    scene = load_scene(kf_scene)
+    loc = Localizer(kf_model, device="cpu")
+    f = scene.train[4]
+    plain = loc.localize(f.color_path)
+    wrong = loc.localize(f.color_path, prior_cam_from_world=_moved(f.cam_from_world, 1.0, 40.0))
+    assert wrong.fallback and not wrong.prior_used
+    assert wrong.status == plain.status and wrong.keyframe_mode == plain.keyframe_mode
+    if plain.ok:  # the same computation as without a prior
+        assert np.allclose(wrong.cam_from_world, plain.cam_from_world, atol=1e-9)
+    near = loc.localize(f.color_path, prior_cam_from_world=_moved(f.cam_from_world, 0.03, 2.0))
+    assert near.prior_used and not near.fallback
+    dt, dr = pose_error(near.cam_from_world, f.cam_from_world)
+    assert dt < 0.01 and np.degrees(dr) < 0.5
+
+
+def test_network_prior_replaces_ransac(tiny_scene, small_model):
+    """Without keyframes the prior is RANSAC's one hypothesis, refined by the same LM and Cauchy steps: near the
+    truth it is as good as RANSAC's pose (this coarse model's poses are 5-15 cm off, and which of its cells count
+    as inliers depends on where the refinement starts); a wrong prior falls back to RANSAC itself."""
+    scene = load_scene(tiny_scene)
+    loc = Localizer(small_model, device="cpu", refine="none")
+    for f in scene.train[3::14]:
+        plain = loc.localize(f.color_path)
+        assert plain.ok, plain.reason
+        near = loc.localize(f.color_path, prior_cam_from_world=_moved(f.cam_from_world, 0.03, 2.0))
+        assert near.prior_used and not near.fallback and near.ok
+        dt, dr = pose_error(near.cam_from_world, f.cam_from_world)
+        dt0, dr0 = pose_error(plain.cam_from_world, f.cam_from_world)
+        assert dt < dt0 + 0.05 and np.degrees(dr) < np.degrees(dr0) + 5, (dt, dt0, np.degrees(dr), np.degrees(dr0))
+        assert near.inliers >= 0.6 * plain.inliers and near.points == plain.points
+        wrong = loc.localize(f.color_path, prior_cam_from_world=_moved(f.cam_from_world, 1.0, 60.0))
+        assert wrong.fallback and not wrong.prior_used
+        assert np.allclose(wrong.cam_from_world, plain.cam_from_world, atol=1e-9)

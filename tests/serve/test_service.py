@@ -1,0 +1,355 @@
+"""sceneloc serve end to end: the real uvicorn server on a free loopback port (in a thread), a tiny trained model,
+HTTP through httpx. Poses are checked against the frames' ground truth and against the in-process localizer;
+every bad input gets its 4xx JSON error, and the service still answers right after all of them (the last test)."""
+import asyncio
+import json
+import socket
+import struct
+import threading
+import time
+import zlib
+from contextlib import contextmanager
+from types import SimpleNamespace
+
+import cv2
+import httpx
+import numpy as np
+import pytest
+import torch
+
+from sceneloc.cli.main import main as cli_main
+from sceneloc.client import Client, ServiceError
+from sceneloc.geometry import invert_rigid, make_rigid, matrix_from_quat_wxyz, pose_error
+from sceneloc.localization.localizer import PRIOR_MAX_SHIFT_SCALES, Localizer
+from sceneloc.localization.tracking import Track
+from sceneloc.localization.uploads import decode_image
+from sceneloc.scenes.sevenscenes import load_scene
+from sceneloc.scenes.synthetic import make_room, make_trajectory, render
+from sceneloc.serve.config import ServeConfig
+from sceneloc.serve.server import build_service
+
+TOKEN = "test-token-123"
+AUTH = {"Authorization": f"Bearer {TOKEN}"}
+LIMITS = {"max_bytes": 400_000, "max_pixels": 1_000_000, "body_timeout": 1.5, "max_sessions": 50, "max_queue": 8}
+
+
+@contextmanager
+def running(model, **options):
+    """The service over ``model`` on a free loopback port, uvicorn in a thread; yields (url, service)."""
+    threads = torch.get_num_threads()
+    config = ServeConfig(workers=1, threads=1, **options)
+    service = build_service(model, config)
+    sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    sock.bind(("127.0.0.1", 0))
+    thread = threading.Thread(target=service.run, args=(sock,), daemon=True)
+    thread.start()
+    deadline = time.monotonic() + 30
+    while not service.server.started:
+        assert time.monotonic() < deadline and thread.is_alive(), "server did not start"
+        time.sleep(0.02)
+    try:
+        yield f"http://127.0.0.1:{sock.getsockname()[1]}", service
+    finally:
+        service.server.should_exit = True
+        thread.join(15)
+        sock.close()
+        torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="module")
+def svc(small_model, tiny_scene):
+    with running(small_model, token=TOKEN, **LIMITS) as (url, service):
+        scene = load_scene(tiny_scene)
+        http = httpx.Client(base_url=url, headers=AUTH, timeout=30)
+        yield SimpleNamespace(url=url, service=service, http=http, scene=scene, model=small_model,
+                              loc=Localizer(small_model, device="cpu"))
+        http.close()
+
+
+@pytest.fixture(scope="module")
+def video(tiny_scene) -> list[tuple[bytes, np.ndarray]]:
+    """(PNG, cam_from_world) of 12 video-like frames: the start of tiny_scene's seq-01 lap rendered at 300 frames a
+    lap instead of 30 (about 1 degree apart; the scene's own frames are 12 degrees apart, too far for a prior)."""
+    room = make_room(3)  # tiny_scene's room (seed 3) and its first lap (seed 3 * 1000 + 1)
+    K = load_scene(tiny_scene).K
+    out = []
+    for world_from_cam in make_trajectory(3001, 300, room)[:12]:
+        rgb, _ = render(room, K, invert_rigid(world_from_cam), 160, 120)
+        out.append((_png(rgb), invert_rigid(world_from_cam)))
+    return out
+
+
+def _png(rgb: np.ndarray) -> bytes:
+    return cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))[1].tobytes()
+
+
+def _jpeg(rgb: np.ndarray) -> bytes:
+    return cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 95])[1].tobytes()
+
+
+def _cam_from_world(record: dict) -> np.ndarray:
+    c = record["cam_from_world"]
+    return make_rigid(matrix_from_quat_wxyz(np.array(c["quat_wxyz"])), np.array(c["t"]))
+
+
+def _post(svc, body: bytes, content_type="image/png", scene="small", headers=None, **params) -> httpx.Response:
+    return svc.http.post(f"/v1/scenes/{scene}/localize", content=body, params=params,
+                         headers={"Content-Type": content_type, **(headers or {})})
+
+
+def _right_pose(svc, frame, record: dict) -> None:
+    """A served pose: the in-process localizer's (same pixels, same intrinsics) and near the ground truth."""
+    assert record["status"] == "ok", record["reason"]
+    here = svc.loc.localize(svc.scene.load_color(frame), K=svc.scene.K)
+    assert here.ok and np.allclose(_cam_from_world(record), here.cam_from_world, atol=1e-6)
+    dt, dr = pose_error(_cam_from_world(record), frame.cam_from_world)
+    assert dt < 0.2 and np.degrees(dr) < 10, (dt, np.degrees(dr))  # a coarse model (tests/localization)
+
+
+# --- poses ------------------------------------------------------------------------------------------
+
+def test_a_synthetic_frame_gets_its_pose(svc):
+    f = svc.scene.train[7]
+    r = _post(svc, f.color_path.read_bytes())
+    assert r.status_code == 200, r.text
+    doc = r.json()
+    assert doc["format"] == "sceneloc-localization" and doc["scene"] == "small" and doc["images"] == 1
+    assert doc["model"] == "small.pt" and doc["session"] is None
+    rec = doc["results"][0]
+    assert rec["image"] == "upload" and rec["intrinsics"]["source"] == "model"
+    _right_pose(svc, f, rec)
+    assert not rec["prior_used"] and not rec["fallback"]
+
+
+def test_multipart_jpeg_with_intrinsics_client_and_cli(svc, capsys):
+    f = svc.scene.train[21]
+    K = svc.scene.K
+    fields = {"fx": str(K[0, 0]), "fy": str(K[1, 1]), "cx": str(K[0, 2]), "cy": str(K[1, 2])}
+    r = svc.http.post("/v1/scenes/small/localize", files={"image": ("frame.png", f.color_path.read_bytes(),
+                                                                    "image/png")}, data=fields)
+    assert r.status_code == 200, r.text
+    rec = r.json()["results"][0]
+    assert rec["image"] == "frame.png" and rec["intrinsics"]["source"] == "given"
+    _right_pose(svc, f, rec)
+    # a JPEG through the client (one scene: it needs no name)
+    with Client(svc.url, token=TOKEN) as c:
+        assert [s["name"] for s in c.scenes()] == ["small"]
+        info = c.scenes()[0]
+        assert (info["width"], info["height"]) == (160, 120) and info["map_bytes"] == svc.model.stat().st_size
+        doc = c.localize(_jpeg(svc.scene.load_color(f)), media_type="image/jpeg", intrinsics=K[[0, 1, 0, 1], [0, 1, 2, 2]])
+        dt, _ = pose_error(_cam_from_world(doc["results"][0]), f.cam_from_world)
+        assert doc["results"][0]["status"] == "ok" and dt < 0.2
+    # and the CLI, whose JSON is the local one's
+    assert cli_main(["localize", "small", str(f.color_path), "--server", svc.url, "--token", TOKEN,
+                     "--format", "json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["scene"] == "small" and out["server"] == svc.url and out["refine"] == "none"
+    _right_pose(svc, f, out["results"][0])
+
+
+def test_a_session_tracks_and_falls_back_where_the_prior_disagrees(svc, video):
+    recs = []
+    for png, _ in video:
+        r = _post(svc, png, session="cam-1")
+        assert r.status_code == 200, r.text
+        recs.append(r.json())
+    assert recs[0]["session_new"] and not any(d["session_new"] for d in recs[1:])
+    first = recs[0]["results"][0]
+    assert not first["prior_used"] and not first["fallback"]
+    used = [d["results"][0]["prior_used"] for d in recs[1:]]
+    assert sum(used) >= 0.8 * len(used), [(d["results"][0]["fallback"], d["results"][0]["reason"]) for d in recs]
+    # the served session is sceneloc.localization.tracking's Track, frame by frame (this coarse model is 10 cm off
+    # on its training frames and far worse between them, so the poses are checked against the same computation
+    # here; tests/localization/test_tracking.py checks tracked poses against ground truth with keyframes)
+    track = Track()
+    for (png, _), d in zip(video, recs):
+        here = track.localize(svc.loc, decode_image(png))
+        rec = d["results"][0]
+        assert (rec["status"], rec["prior_used"], rec["fallback"]) == (here.status, here.prior_used, here.fallback)
+        if here.ok:
+            assert np.allclose(_cam_from_world(rec), here.cam_from_world, atol=1e-6)
+    dt, dr = pose_error(_cam_from_world(first), video[0][1])  # the first frame is the scene's first training frame
+    assert dt < 0.2 and np.degrees(dr) < 10, (dt, np.degrees(dr))
+    # the camera "jumps" to a frame far from where the session expects it: the prior disagrees
+    scale = float(svc.loc.model.net.scale)
+    last = video[-1][1]
+    far = max(svc.scene.train, key=lambda g: pose_error(g.cam_from_world, last)[0])
+    assert pose_error(far.cam_from_world, last)[0] > 2 * PRIOR_MAX_SHIFT_SCALES * scale
+    d = _post(svc, far.color_path.read_bytes(), session="cam-1").json()["results"][0]
+    assert d["fallback"] and not d["prior_used"]
+    _right_pose(svc, far, d)  # full relocalization: the pose of a query without a session
+    d = _post(svc, far.color_path.read_bytes(), session="cam-1").json()["results"][0]
+    assert d["prior_used"] and not d["fallback"]  # tracking from the new place
+    dt, _ = pose_error(_cam_from_world(d), far.cam_from_world)
+    assert dt < 0.2
+    assert svc.http.delete("/v1/scenes/small/sessions/cam-1").status_code == 204
+    assert svc.http.delete("/v1/scenes/small/sessions/cam-1").json()["error"] == "unknown_session"
+
+
+# --- bad input --------------------------------------------------------------------------------------
+
+def _bomb_png(w: int, h: int) -> bytes:
+    def chunk(kind, data):
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+    rows = zlib.compress((b"\x00" * (3 * w + 1)) * h, 9)
+    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0)) + \
+        chunk(b"IDAT", rows) + chunk(b"IEND", b"")
+
+
+def _bad_cases(svc):
+    f = svc.scene.train[7]
+    png = f.color_path.read_bytes()
+    jpg = _jpeg(svc.scene.load_color(f))
+    return [
+        ("not an image", dict(body=b"GIF89a is not what this is" * 10), 400, "unsupported_format"),
+        ("text", dict(body=b"hello" * 100), 400, "not_an_image"),
+        ("truncated jpeg", dict(body=jpg[:len(jpg) * 2 // 3], content_type="image/jpeg"), 400, "truncated"),
+        ("truncated png", dict(body=png[:len(png) // 2]), 400, "truncated"),
+        ("empty", dict(body=b""), 400, "empty"),
+        ("too many bytes", dict(body=png + b"\0" * LIMITS["max_bytes"]), 413, "too_large"),
+        ("bomb", dict(body=_bomb_png(3000, 2000)), 413, "too_many_pixels"),
+        ("unknown scene", dict(body=png, scene="nowhere"), 404, "unknown_scene"),
+        ("negative focal", dict(body=png, fx=-500, fy=500, cx=80, cy=60), 422, "bad_parameter"),
+        ("nan focal", dict(body=png, focal="nan"), 422, "bad_parameter"),
+        ("partial intrinsics", dict(body=png, fx=130), 422, "bad_parameter"),
+        ("principal point outside", dict(body=png, fx=130, fy=130, cx=320, cy=240), 400, "bad_intrinsics"),
+        ("wrong content type", dict(body=png, content_type="text/plain"), 415, "unsupported_media_type"),
+        ("png sent as jpeg", dict(body=png, content_type="image/jpeg"), 400, "not_an_image"),
+        ("long session", dict(body=png, session="s" * 200), 422, "bad_parameter"),
+        ("odd session", dict(body=png, session="../../etc passwd"), 422, "bad_parameter"),
+        ("unknown parameter", dict(body=png, fov_deg=60), 422, "bad_parameter"),
+        ("no token", dict(body=png, headers={"Authorization": ""}), 401, "unauthorized"),
+        ("wrong token", dict(body=png, headers={"Authorization": "Bearer nope"}), 401, "unauthorized"),
+    ]
+
+
+def test_bad_input_gets_a_clear_4xx_json_error(svc):
+    for what, case, status, code in _bad_cases(svc):
+        r = _post(svc, **case)
+        assert r.status_code == status, (what, r.status_code, r.text)
+        doc = r.json()
+        assert doc["error"] == code, (what, doc)
+        assert doc["message"] and "\n" not in doc["message"] and "Traceback" not in doc["message"], what
+    assert _post(svc, b"x", headers={"Authorization": ""}).headers["www-authenticate"] == "Bearer"
+    assert svc.http.get("/v1/scenes", headers={"Authorization": ""}).status_code == 401
+    assert httpx.get(f"{svc.url}/healthz").status_code == 200  # probes need no token
+    assert svc.http.get("/v1/nothing").json()["error"] == "not_found"
+    # a multipart form without its image, and one that gives a parameter twice
+    r = svc.http.post("/v1/scenes/small/localize", files={"photo": ("a.png", b"x", "image/png")})
+    assert r.status_code == 400 and r.json()["error"] == "bad_form"
+    r = svc.http.post("/v1/scenes/small/localize?focal=100", files={"image": ("a.png", b"x", "image/png")},
+                      data={"focal": "100"})
+    assert r.status_code == 400 and "both" in r.json()["message"]
+
+
+def test_a_client_that_trickles_its_body_times_out(svc):
+    host, port = svc.url.removeprefix("http://").split(":")
+    t0 = time.monotonic()
+    with socket.create_connection((host, int(port)), timeout=10) as s:
+        s.sendall(f"POST /v1/scenes/small/localize HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer {TOKEN}\r\n"
+                  f"Content-Type: image/png\r\nContent-Length: 100000\r\n\r\n".encode())
+        answer = b""
+        for _ in range(40):  # one byte every 0.1 s: it would take hours
+            try:
+                s.sendall(b"\x89")
+            except OSError:
+                break
+            s.settimeout(0.1)
+            try:
+                answer += s.recv(4096)
+                if b"\r\n\r\n" in answer:
+                    break
+            except TimeoutError:
+                pass
+    assert answer.startswith(b"HTTP/1.1 408"), answer[:200]
+    assert b'"error":"timeout"' in answer and time.monotonic() - t0 < 3 * LIMITS["body_timeout"]
+
+
+def test_a_full_queue_answers_503_with_retry_after(svc):
+    f = svc.scene.train[7]
+    body = f.color_path.read_bytes()
+
+    async def burst():
+        async with httpx.AsyncClient(base_url=svc.url, headers={**AUTH, "Content-Type": "image/png"}, timeout=60,
+                                     limits=httpx.Limits(max_connections=60)) as c:
+            return await asyncio.gather(*(c.post("/v1/scenes/small/localize", content=body) for _ in range(60)))
+
+    answers = asyncio.run(burst())
+    codes = [a.status_code for a in answers]
+    assert set(codes) <= {200, 503} and codes.count(503) > 0 and codes.count(200) >= 1 + LIMITS["max_queue"] // 2
+    for a in answers:
+        if a.status_code == 503:
+            assert a.json()["error"] == "queue_full" and int(a.headers["retry-after"]) >= 1
+        else:
+            _right_pose(svc, f, a.json()["results"][0])
+
+
+def test_a_thousand_sessions_at_once_keep_memory_bounded(svc):
+    small = _png(cv2.resize(svc.scene.load_color(svc.scene.train[7]), (40, 30), interpolation=cv2.INTER_AREA))
+    focal = float(svc.scene.K[0, 0])  # the model's focal length: the network sees 40x30 pixels, a quick query
+
+    async def open_all():
+        async with httpx.AsyncClient(base_url=svc.url, headers={**AUTH, "Content-Type": "image/png"}, timeout=60,
+                                     limits=httpx.Limits(max_connections=8)) as c:  # within the queue: no 503
+            return await asyncio.gather(*(c.post("/v1/scenes/small/localize", content=small,
+                                                 params={"session": f"s{i}", "focal": focal}) for i in range(1000)))
+
+    answers = asyncio.run(open_all())
+    assert [a.status_code for a in answers] == [200] * 1000
+    assert all(a.json()["session_new"] for a in answers)
+    health = svc.http.get("/healthz").json()
+    assert health["sessions"] == LIMITS["max_sessions"]  # the oldest were dropped
+    assert svc.service.server.config.app.state.sessions.dropped >= 1000 - LIMITS["max_sessions"]
+
+
+def test_openapi_describes_the_api(svc):
+    spec = svc.http.get("/openapi.json").json()
+    post = spec["paths"]["/v1/scenes/{scene}/localize"]["post"]
+    assert {"image/jpeg", "image/png", "multipart/form-data"} <= set(post["requestBody"]["content"])
+    assert {p["name"] for p in post["parameters"]} >= {"scene", "fx", "fy", "cx", "cy", "focal", "fov", "session"}
+    ok = post["responses"]["200"]["content"]["application/json"]["schema"]["$ref"].rsplit("/", 1)[1]
+    assert ok == "LocalizeResponse" and "ResultRecord" in spec["components"]["schemas"]
+    assert {"401", "404", "413", "415", "422", "503"} <= set(post["responses"])
+
+
+def test_metrics_count_what_happened(svc):
+    text = svc.http.get("/metrics").text
+    values = {}
+    for line in text.splitlines():
+        if not line.startswith("#"):
+            key, v = line.rsplit(" ", 1)
+            values[key] = float(v)
+    assert values['sceneloc_queries_total{scene="small",status="ok"}'] >= 10
+    assert values['sceneloc_rejected_total{status="415",error="unsupported_media_type"}'] >= 1
+    assert values['sceneloc_rejected_total{status="503",error="queue_full"}'] >= 1
+    assert values['sceneloc_session_queries_total{scene="small",prior="used"}'] >= 7
+    assert values['sceneloc_session_queries_total{scene="small",prior="fallback"}'] >= 1
+    assert values['sceneloc_query_seconds_count{scene="small"}'] == values['sceneloc_query_seconds_bucket{scene="small",le="+Inf"}']
+    assert values["process_resident_memory_bytes"] > 0
+    assert sum(v for k, v in values.items() if k.startswith("sceneloc_failures_total")) >= 1000  # 40x30: no pose
+
+
+def test_still_right_after_all_of_that(svc):
+    for f in svc.scene.train[5:60:18]:
+        r = _post(svc, f.color_path.read_bytes())
+        assert r.status_code == 200
+        _right_pose(svc, f, r.json()["results"][0])
+    assert svc.http.get("/healthz").json()["queue_waiting"] == 0
+
+
+def test_service_errors_reach_the_client_and_the_cli(svc, tmp_path, capsys):
+    with Client(svc.url) as c:  # no token
+        with pytest.raises(ServiceError) as e:
+            c.scenes()
+        assert e.value.status == 401 and e.value.code == "unauthorized"
+    bad = tmp_path / "bad.png"
+    bad.write_bytes(b"not a png")
+    assert cli_main(["localize", "small", str(bad), "--server", svc.url, "--token", TOKEN]) == 2
+    assert "bad.png" in capsys.readouterr().err
+    assert cli_main(["localize", "small", str(bad), "--server", svc.url, "--threshold", "5"]) == 2
+    assert "--threshold cannot be set" in capsys.readouterr().err
+    with Client("http://127.0.0.1:9", timeout_s=2) as c:  # nothing listens there
+        with pytest.raises(ServiceError) as e:
+            c.health()
+        assert e.value.code == "unreachable"
