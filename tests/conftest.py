@@ -48,3 +48,25 @@ def small_model(tiny_scene, tmp_path_factory) -> Path:
         return train_small_model(tiny_scene, tmp_path_factory.mktemp("model") / "small.pt")
     finally:
         torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="session")
+def kf_model(kf_scene, tmp_path_factory) -> Path:
+    """An untrained network with keyframes of ``kf_scene``: every pose it gives comes from the keyframes (the
+    network alone finds none), so a pose checks the keyframe path, and its precision the keyframes' depth."""
+    import torch
+
+    from sceneloc.network.model import SceneCoordNet, fuse_conv_bn
+    from sceneloc.network.model_file import save_model
+    from sceneloc.scenes.sevenscenes import load_scene
+    from sceneloc.training.keyframes import build_keyframes
+
+    scene = load_scene(kf_scene)
+    arch = {"encoder_width": 8, "channels": 64, "head_hidden": 64}
+    torch.manual_seed(0)
+    net = SceneCoordNet(center=(0.0, 0.0, 1.0), scale=2.0, **arch).eval()
+    kf = build_keyframes(kf_scene, fuse_conv_bn(net.encoder), scene.K, max_keyframes=20, progress=False)
+    path = tmp_path_factory.mktemp("kf_model") / "kf.pt"
+    save_model(path, net, {"arch": arch, "train_size": [scene.width, scene.height], "K": scene.K.tolist()},
+               keyframes=kf)
+    return path

@@ -6,38 +6,19 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-import torch
 
 from sceneloc.cli.main import main as cli_main
 from sceneloc.geometry import intrinsics_matrix, invert_rigid, make_rigid, pose_error
 from sceneloc.localization.localizer import LocalizationResult, Localizer
 from sceneloc.localization.queries import gather_queries
 from sceneloc.localization.tracking import MAX_MISSES, Track, localize_sequence
-from sceneloc.network.model import SceneCoordNet, fuse_conv_bn
-from sceneloc.network.model_file import save_model
 from sceneloc.scenes.sevenscenes import load_scene
 from sceneloc.scenes.synthetic import make_room, make_trajectory, render
-from sceneloc.training.keyframes import build_keyframes
 
 
 def _moved(cam_from_world: np.ndarray, t_m: float, deg: float, axis=(0.6, -0.8, 0.0)) -> np.ndarray:
     R, _ = cv2.Rodrigues(np.radians(deg) * np.asarray(axis, float))
     return make_rigid(R, np.array([t_m, -t_m, t_m]) / np.sqrt(3)) @ cam_from_world
-
-
-@pytest.fixture(scope="module")
-def kf_model(kf_scene, tmp_path_factory) -> Path:
-    """An untrained network with keyframes of the room: every pose it gives comes from the keyframes (the network
-    alone finds none), so a tracked frame's pose checks the prior path, and its precision the keyframes' depth."""
-    scene = load_scene(kf_scene)
-    arch = {"encoder_width": 8, "channels": 64, "head_hidden": 64}
-    torch.manual_seed(0)
-    net = SceneCoordNet(center=(0.0, 0.0, 1.0), scale=2.0, **arch).eval()
-    kf = build_keyframes(kf_scene, fuse_conv_bn(net.encoder), scene.K, max_keyframes=20, progress=False)
-    path = tmp_path_factory.mktemp("kf_model") / "kf.pt"
-    save_model(path, net, {"arch": arch, "train_size": [scene.width, scene.height], "K": scene.K.tolist()},
-               keyframes=kf)
-    return path
 
 
 @pytest.fixture(scope="module")

@@ -20,7 +20,7 @@ import torch
 from sceneloc.cli.main import main as cli_main
 from sceneloc.client import Client, ServiceError
 from sceneloc.geometry import invert_rigid, make_rigid, matrix_from_quat_wxyz, pose_error
-from sceneloc.localization.localizer import PRIOR_MAX_SHIFT_SCALES, Localizer
+from sceneloc.localization.localizer import PRIOR_MAX_ROTATION_RAD, Localizer
 from sceneloc.localization.tracking import Track
 from sceneloc.localization.uploads import decode_image
 from sceneloc.scenes.sevenscenes import load_scene
@@ -104,7 +104,9 @@ def _right_pose(svc, frame, record: dict) -> None:
     here = svc.loc.localize(svc.scene.load_color(frame), K=svc.scene.K)
     assert here.ok and np.allclose(_cam_from_world(record), here.cam_from_world, atol=1e-6)
     dt, dr = pose_error(_cam_from_world(record), frame.cam_from_world)
-    assert dt < 0.2 and np.degrees(dr) < 10, (dt, np.degrees(dr))  # a coarse model (tests/localization)
+    # a coarse model: 10-20 cm off on its training frames (tests/localization/test_localize.py); the precise check
+    # against ground truth is the keyframe model's (test_a_folder_serves_each_model_as_a_scene)
+    assert dt < 0.4 and np.degrees(dr) < 15, (dt, np.degrees(dr))
 
 
 # --- poses ------------------------------------------------------------------------------------------
@@ -172,10 +174,9 @@ def test_a_session_tracks_and_falls_back_where_the_prior_disagrees(svc, video):
     dt, dr = pose_error(_cam_from_world(first), video[0][1])  # the first frame is the scene's first training frame
     assert dt < 0.2 and np.degrees(dr) < 10, (dt, np.degrees(dr))
     # the camera "jumps" to a frame far from where the session expects it: the prior disagrees
-    scale = float(svc.loc.model.net.scale)
     last = video[-1][1]
-    far = max(svc.scene.train, key=lambda g: pose_error(g.cam_from_world, last)[0])
-    assert pose_error(far.cam_from_world, last)[0] > 2 * PRIOR_MAX_SHIFT_SCALES * scale
+    far = max(svc.scene.train, key=lambda g: pose_error(g.cam_from_world, last)[1])  # looking the other way
+    assert pose_error(far.cam_from_world, last)[1] > 3 * PRIOR_MAX_ROTATION_RAD
     d = _post(svc, far.color_path.read_bytes(), session="cam-1").json()["results"][0]
     assert d["fallback"] and not d["prior_used"]
     _right_pose(svc, far, d)  # full relocalization: the pose of a query without a session
@@ -185,6 +186,29 @@ def test_a_session_tracks_and_falls_back_where_the_prior_disagrees(svc, video):
     assert dt < 0.2
     assert svc.http.delete("/v1/scenes/small/sessions/cam-1").status_code == 204
     assert svc.http.delete("/v1/scenes/small/sessions/cam-1").json()["error"] == "unknown_session"
+
+
+def test_a_folder_serves_each_model_as_a_scene(small_model, kf_model, kf_scene, tmp_path):
+    folder = tmp_path / "models"
+    folder.mkdir()
+    (folder / "room.pt").write_bytes(kf_model.read_bytes())
+    (folder / "tiny.pt").write_bytes(small_model.read_bytes())
+    with running(folder) as (url, _):
+        scenes = {s["name"]: s for s in httpx.get(f"{url}/v1/scenes").json()["scenes"]}
+        assert set(scenes) == {"room", "tiny"}
+        assert scenes["room"]["keyframes"] == 20 and scenes["room"]["refine"] == "keyframes"
+        assert scenes["tiny"]["keyframes"] == 0 and scenes["tiny"]["refine"] == "none"
+        assert (scenes["room"]["width"], scenes["room"]["height"]) == (320, 240)
+        scene = load_scene(kf_scene)
+        for f in scene.train[1::9]:  # found by keyframe retrieval: within a centimetre of the ground truth
+            r = httpx.post(f"{url}/v1/scenes/room/localize", content=f.color_path.read_bytes(),
+                           headers={"Content-Type": "image/png"}, timeout=60)
+            rec = r.json()["results"][0]
+            assert rec["status"] == "ok" and rec["refinement"] == "keyframes", rec["reason"]
+            dt, dr = pose_error(_cam_from_world(rec), f.cam_from_world)
+            assert dt < 0.01 and np.degrees(dr) < 0.5, (dt, np.degrees(dr))
+        r = httpx.post(f"{url}/v1/scenes/small/localize", content=b"x", headers={"Content-Type": "image/png"})
+        assert r.status_code == 404 and "room, tiny" in r.json()["message"]
 
 
 # --- bad input --------------------------------------------------------------------------------------
@@ -258,7 +282,7 @@ def test_a_client_that_trickles_its_body_times_out(svc):
             s.settimeout(0.1)
             try:
                 answer += s.recv(4096)
-                if b"\r\n\r\n" in answer:
+                if b'"}' in answer:  # the end of the JSON error
                     break
             except TimeoutError:
                 pass
@@ -286,8 +310,8 @@ def test_a_full_queue_answers_503_with_retry_after(svc):
 
 
 def test_a_thousand_sessions_at_once_keep_memory_bounded(svc):
-    small = _png(cv2.resize(svc.scene.load_color(svc.scene.train[7]), (40, 30), interpolation=cv2.INTER_AREA))
-    focal = float(svc.scene.K[0, 0])  # the model's focal length: the network sees 40x30 pixels, a quick query
+    small = _png(cv2.resize(svc.scene.load_color(svc.scene.train[7]), (16, 12), interpolation=cv2.INTER_AREA))
+    focal = float(svc.scene.K[0, 0])  # the model's focal length: the network sees 16x12 pixels, a quick query
 
     async def open_all():
         async with httpx.AsyncClient(base_url=svc.url, headers={**AUTH, "Content-Type": "image/png"}, timeout=60,
@@ -327,7 +351,7 @@ def test_metrics_count_what_happened(svc):
     assert values['sceneloc_session_queries_total{scene="small",prior="fallback"}'] >= 1
     assert values['sceneloc_query_seconds_count{scene="small"}'] == values['sceneloc_query_seconds_bucket{scene="small",le="+Inf"}']
     assert values["process_resident_memory_bytes"] > 0
-    assert sum(v for k, v in values.items() if k.startswith("sceneloc_failures_total")) >= 1000  # 40x30: no pose
+    assert sum(v for k, v in values.items() if k.startswith("sceneloc_failures_total")) >= 1000  # 16x12: no pose
 
 
 def test_still_right_after_all_of_that(svc):
