@@ -223,6 +223,9 @@ def main(argv: list[str] | None = None) -> int:
             except subprocess.TimeoutExpired:
                 proc.kill()
         server_log = log.read_text()[-4000:]
+    # the in-process query time once more: on a shared machine the load may have changed while the server ran
+    again = in_process(args.model, frames, bodies, scene.K, workers, threads, 0.0)
+    base["query_ms_worker_threads_after"] = again["query_ms_worker_threads"]
     one = next((ph for ph in phases if ph["clients"] == 1), None)
     four = next((ph for ph in phases if ph["clients"] == 4), None)
     checks = {
