@@ -21,6 +21,7 @@ from sceneloc.errors import InputError
 from sceneloc.geometry import (
     camera_center,
     invert_rigid,
+    is_rigid,
     make_rigid,
     matrix_from_quat_wxyz,
     pose_error,
@@ -218,6 +219,8 @@ class Localizer:
         the pose came from the prior. Several threads may call this at once (the service does).
         """
         t0 = time.perf_counter()
+        if prior_cam_from_world is not None and not is_rigid(np.asarray(prior_cam_from_world, float)):
+            raise ValueError("prior_cam_from_world must be a finite 4x4 rigid transform")
         try:
             q = prepare_query(image, self.camera, self.model.K, self.model.train_size, K=K, name=name, query=query,
                               cache=self._scene_cache, cameras=self.map_cameras, lens=self.lens)

@@ -177,7 +177,7 @@ def create_app(scenes: dict[str, Scene], config: ServeConfig, workers: int, thre
         if media_type == MULTIPART:
             body, part_type, filename, params = await _parse_form(request, body, params)
             media_type = part_type if part_type in MEDIA_TYPES else None
-            name = name or params.name or filename
+            name = name or params.name or (filename or "")[:256]  # the client's file name, as the name param
         elif media_type == "application/octet-stream":
             media_type = None
         name = name or "upload"

@@ -3,8 +3,9 @@ from __future__ import annotations
 
 import socket
 import sys
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import torch
 import uvicorn
@@ -24,10 +25,16 @@ class Service:
     server: uvicorn.Server
     workers: int
     threads_per_worker: int
+    _blas_limit: Any = field(default=None, repr=False)
 
     def run(self, sock: socket.socket | None = None) -> None:
-        """Serve until interrupted (or ``server.should_exit``); ``sock``: an already bound socket."""
-        self.server.run(sockets=[sock] if sock is not None else None)
+        """Serve until interrupted (or ``server.should_exit``); ``sock``: an already bound socket. The process's
+        BLAS threads are as before afterwards (a service embedded in another program, the tests)."""
+        try:
+            self.server.run(sockets=[sock] if sock is not None else None)
+        finally:
+            if self._blas_limit is not None:
+                self._blas_limit.restore_original_limits()
 
 
 def plan_threads(config: ServeConfig) -> tuple[int, int]:
@@ -46,13 +53,13 @@ def build_service(model_or_dir: str | Path, config: ServeConfig) -> Service:
     torch.set_num_threads(threads)
     # numpy's and OpenCV's OpenBLAS on one thread for good: the localizer limits it per query too, but with several
     # workers one query's limit would end while another runs (docs/experiments/2026-12-18_one-blas-thread.md)
-    threadpool_limits(1, user_api="blas")
+    blas_limit = threadpool_limits(1, user_api="blas")
     scenes = load_scenes(model_or_dir, device=config.device, precision=config.precision, refine=config.refine,
                          threshold_px=config.threshold)
     app = create_app(scenes, config, workers, threads)
     uv = uvicorn.Config(app, host=config.host, port=config.port, limit_concurrency=config.max_connections,
                         access_log=config.access_log, log_level="info", server_header=False)
-    return Service(scenes, uvicorn.Server(uv), workers, threads)
+    return Service(scenes, uvicorn.Server(uv), workers, threads, blas_limit)
 
 
 def announce(service: Service, config: ServeConfig, out=sys.stderr) -> None:
