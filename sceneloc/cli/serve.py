@@ -27,7 +27,7 @@ def run(args) -> int:
     # imported here, not at the top: FastAPI and uvicorn are an optional extra, and every other command must
     # work without them
     try:
-        from sceneloc.serve.server import announce, build_service
+        from sceneloc.serve.server import announce, build_service, listen_socket
     except ImportError as e:
         raise InputError(f"sceneloc serve needs FastAPI and uvicorn ({e.name} is missing): "
                          f"pip install -e \".[serve]\"") from None
@@ -35,7 +35,9 @@ def run(args) -> int:
     config = ServeConfig(**values, access_log=args.access_log)
     if config.token is None and os.environ.get(TOKEN_ENV):
         config.token = os.environ[TOKEN_ENV]
+    config.check()
+    sock = listen_socket(config.host, config.port)  # first: a taken port fails before the models load
     service = build_service(args.model, config)
-    announce(service, config)
-    service.run()
+    announce(service, config, port=sock.getsockname()[1])
+    service.run(sock)
     return 0

@@ -11,6 +11,7 @@ import torch
 import uvicorn
 from threadpoolctl import threadpool_limits
 
+from sceneloc.errors import InputError
 from sceneloc.runtime import cpu_threads
 from sceneloc.serve.app import create_app
 from sceneloc.serve.config import ServeConfig
@@ -62,11 +63,24 @@ def build_service(model_or_dir: str | Path, config: ServeConfig) -> Service:
     return Service(scenes, uvicorn.Server(uv), workers, threads, blas_limit)
 
 
-def announce(service: Service, config: ServeConfig, out=sys.stderr) -> None:
+def listen_socket(host: str, port: int) -> socket.socket:
+    """A socket bound to host:port (port 0: a free one), for uvicorn; InputError where it cannot be had (the port is
+    taken, the address is not this machine's), one line instead of uvicorn's exit."""
+    try:
+        family = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)[0][0]
+        sock = socket.socket(family, socket.SOCK_STREAM)
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        sock.bind((host, port))
+    except OSError as e:
+        raise InputError(f"--host {host} --port {port}: cannot listen there ({e.strerror or e})") from None
+    return sock
+
+
+def announce(service: Service, config: ServeConfig, port: int | None = None, out=sys.stderr) -> None:
     names = ", ".join(f"{s.name} ({s.localizer.refine}, {s.localizer.precision})" for s in service.scenes.values())
     auth = "bearer token required" if config.token else "no token (anyone who can connect may query)"
     print(f"sceneloc serve: {len(service.scenes)} scene(s): {names}; {service.workers} worker(s) x "
-          f"{service.threads_per_worker} torch thread(s); {auth}; http://{config.host}:{config.port}/docs",
+          f"{service.threads_per_worker} torch thread(s); {auth}; http://{config.host}:{port or config.port}/docs",
           file=out, flush=True)
     if service.workers * service.threads_per_worker > cpu_threads():
         print(f"sceneloc serve: warning: {service.workers} workers x {service.threads_per_worker} threads is more "

@@ -52,6 +52,11 @@ def test_bad_models_and_flags_are_one_line(tmp_path, small_model, capsys):
     line = _one_error_line(capsys, folder)
     assert "evil.pt" in line and "not a sceneloc model" in line and not marker.exists()
     assert "--max-queue 0: must be positive" in _one_error_line(capsys, small_model, "--max-queue", "0")
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        line = _one_error_line(capsys, small_model, "--port", taken.getsockname()[1])
+        assert "cannot listen there" in line
     shutil.copy(small_model, tmp_path / "bad name!.pt")
     assert "cannot name a scene" in _one_error_line(capsys, tmp_path / "bad name!.pt")
 
