@@ -58,6 +58,36 @@ def test_track_predicts_constant_velocity_and_forgets_after_misses():
     assert np.allclose(track.predict(), step @ T0)
 
 
+class _Scripted:
+    """A stand-in localizer whose results say fallback or prior_used as scripted, recording the priors given."""
+
+    def __init__(self, outcomes):
+        self.outcomes, self.priors = list(outcomes), []
+
+    def localize(self, image, K=None, name=None, query=None, prior_cam_from_world=None):
+        self.priors.append(prior_cam_from_world is not None)
+        kind = self.outcomes.pop(0)
+        return LocalizationResult("f", "ok", cam_from_world=np.eye(4), fallback=kind == "fallback" and
+                                  prior_cam_from_world is not None, prior_used=kind == "used" and
+                                  prior_cam_from_world is not None)
+
+
+def test_a_prior_that_keeps_disagreeing_is_tried_less_often():
+    # every frame would fall back: after two in a row the prior is skipped 1, 2, 4, ... frames between tries
+    loc = _Scripted(["fallback"] * 30)
+    track = Track()
+    for _ in range(30):
+        track.localize(loc, None)
+    assert loc.priors[:12] == [False, True, True, False, True, False, False, True, False, False, False, False]
+    assert sum(loc.priors) <= 8
+    # one good frame makes it try every frame again
+    loc = _Scripted(["fallback", "fallback", "fallback", "used", "used", "used"])
+    track = Track()
+    for _ in range(6):
+        track.localize(loc, None)
+    assert loc.priors == [False, True, True, False, True, True]
+
+
 def test_keyframe_model_tracks_a_sequence_without_the_network(kf_model, video, tmp_path):
     folder, gt = video
     loc = Localizer(kf_model, device="cpu")
