@@ -30,7 +30,8 @@ from sceneloc.serve.server import build_service
 
 TOKEN = "test-token-123"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
-LIMITS = {"max_bytes": 400_000, "max_pixels": 1_000_000, "body_timeout": 1.5, "max_sessions": 50, "max_queue": 8}
+LIMITS = {"max_bytes": 400_000, "max_pixels": 1_000_000, "body_timeout": 1.5, "max_sessions": 50, "max_queue": 8,
+          "session_timeout": 600.0}  # no session expires during the module, however slow the machine
 
 
 @contextmanager
