@@ -279,20 +279,22 @@ async def _parse_form(request: Request, body: bytes, params: LocalizeParams
                                      max_part_size=1024).parse()
     except MultiPartException as e:
         raise ApiError(400, "bad_form", f"multipart form: {e.message}") from None
-    image = form.get("image")
-    if not isinstance(image, UploadFile):
-        raise ApiError(400, "bad_form", "multipart form: no file field 'image'")
-    fields = {k: v for k, v in form.multi_items() if k != "image" and isinstance(v, str)}
-    given = params.model_dump(exclude_none=True)
-    both = sorted(set(fields) & set(given))
-    if both:
-        raise ApiError(400, "bad_form", f"multipart form: {', '.join(both)} given both in the URL and the form")
-    try:
-        merged = LocalizeParams.model_validate({**given, **fields})
-    except ValidationError as e:
-        raise ApiError(422, "bad_parameter", _first_error(e.errors())) from None
-    data = await image.read()
-    await form.close()
+    try:  # the form's files are closed whatever happens (they may be spooled to disk)
+        image = form.get("image")
+        if not isinstance(image, UploadFile):
+            raise ApiError(400, "bad_form", "multipart form: no file field 'image'")
+        fields = {k: v for k, v in form.multi_items() if k != "image" and isinstance(v, str)}
+        given = params.model_dump(exclude_none=True)
+        both = sorted(set(fields) & set(given))
+        if both:
+            raise ApiError(400, "bad_form", f"multipart form: {', '.join(both)} given both in the URL and the form")
+        try:
+            merged = LocalizeParams.model_validate({**given, **fields})
+        except ValidationError as e:
+            raise ApiError(422, "bad_parameter", _first_error(e.errors())) from None
+        data = await image.read()
+    finally:
+        await form.close()
     part_type = (image.content_type or "").split(";")[0].strip().lower() or None
     return data, part_type, image.filename, merged
 
