@@ -44,9 +44,9 @@ def test_dispatcher_runs_in_arrival_order_and_a_session_one_at_a_time():
 
 def test_dispatcher_refuses_beyond_its_queue_with_a_retry_time():
     d = Dispatcher(workers=1, max_queue=3)
-    gate = threading.Event()
-    d.submit(lambda: gate.wait(5))
-    time.sleep(0.05)  # the worker has taken it: the queue is empty
+    gate, started = threading.Event(), threading.Event()
+    d.submit(lambda: (started.set(), gate.wait(5)))
+    assert started.wait(5)  # the worker has taken it: the queue is empty
     waiting = [d.submit(lambda: 1) for _ in range(3)]
     with pytest.raises(QueueFull) as e:
         d.submit(lambda: 1)

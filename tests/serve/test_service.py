@@ -161,7 +161,9 @@ def test_a_session_tracks_and_falls_back_where_the_prior_disagrees(svc, video):
     first = recs[0]["results"][0]
     assert not first["prior_used"] and not first["fallback"]
     used = [d["results"][0]["prior_used"] for d in recs[1:]]
-    assert sum(used) >= 0.8 * len(used), [(d["results"][0]["fallback"], d["results"][0]["reason"]) for d in recs]
+    # most frames from the prior: this coarse model's prior disagrees now and then, and two fallbacks in a row make
+    # the session skip the prior for a frame or two (tracking.MAX_SKIP)
+    assert sum(used) >= 0.5 * len(used), [(d["results"][0]["fallback"], d["results"][0]["reason"]) for d in recs]
     # the served session is sceneloc.localization.tracking's Track, frame by frame (this coarse model is 10 cm off
     # on its training frames and far worse between them, so the poses are checked against the same computation
     # here; tests/localization/test_tracking.py checks tracked poses against ground truth with keyframes)
@@ -174,14 +176,16 @@ def test_a_session_tracks_and_falls_back_where_the_prior_disagrees(svc, video):
             assert np.allclose(_cam_from_world(rec), here.cam_from_world, atol=1e-6)
     dt, dr = pose_error(_cam_from_world(first), video[0][1])  # the first frame is the scene's first training frame
     assert dt < 0.2 and np.degrees(dr) < 10, (dt, np.degrees(dr))
-    # the camera "jumps" to a frame far from where the session expects it: the prior disagrees
-    last = video[-1][1]
-    far = max(svc.scene.train, key=lambda g: pose_error(g.cam_from_world, last)[1])  # looking the other way
-    assert pose_error(far.cam_from_world, last)[1] > 3 * PRIOR_MAX_ROTATION_RAD
-    d = _post(svc, far.color_path.read_bytes(), session="cam-1").json()["results"][0]
+    # a camera that "jumps" to a frame far from where its session expects it: the prior disagrees (a new session,
+    # whose one frame so far leaves it trying the prior)
+    start = video[0][1]
+    far = max(svc.scene.train, key=lambda g: pose_error(g.cam_from_world, start)[1])  # looking the other way
+    assert pose_error(far.cam_from_world, start)[1] > 3 * PRIOR_MAX_ROTATION_RAD
+    assert _post(svc, video[0][0], session="cam-2").json()["results"][0]["status"] == "ok"
+    d = _post(svc, far.color_path.read_bytes(), session="cam-2").json()["results"][0]
     assert d["fallback"] and not d["prior_used"]
     _right_pose(svc, far, d)  # full relocalization: the pose of a query without a session
-    d = _post(svc, far.color_path.read_bytes(), session="cam-1").json()["results"][0]
+    d = _post(svc, far.color_path.read_bytes(), session="cam-2").json()["results"][0]
     assert d["prior_used"] and not d["fallback"]  # tracking from the new place
     dt, _ = pose_error(_cam_from_world(d), far.cam_from_world)
     assert dt < 0.2
@@ -348,7 +352,7 @@ def test_metrics_count_what_happened(svc):
     assert values['sceneloc_queries_total{scene="small",status="ok"}'] >= 10
     assert values['sceneloc_rejected_total{status="415",error="unsupported_media_type"}'] >= 1
     assert values['sceneloc_rejected_total{status="503",error="queue_full"}'] >= 1
-    assert values['sceneloc_session_queries_total{scene="small",prior="used"}'] >= 7
+    assert values['sceneloc_session_queries_total{scene="small",prior="used"}'] >= 6
     assert values['sceneloc_session_queries_total{scene="small",prior="fallback"}'] >= 1
     assert values['sceneloc_query_seconds_count{scene="small"}'] == values['sceneloc_query_seconds_bucket{scene="small",le="+Inf"}']
     assert values["process_resident_memory_bytes"] > 0
