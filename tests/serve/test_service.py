@@ -149,6 +149,14 @@ def test_multipart_jpeg_with_intrinsics_client_and_cli(svc, capsys):
     out = json.loads(capsys.readouterr().out)
     assert out["scene"] == "small" and out["server"] == svc.url and out["refine"] == "none"
     _right_pose(svc, f, out["results"][0])
+    # --sequence: the frames go as one session, closed at the end
+    sessions = svc.http.get("/healthz").json()["sessions"]
+    frames = [str(g.color_path) for g in svc.scene.train[21:23]]
+    assert cli_main(["localize", "small", *frames, "--server", svc.url, "--token", TOKEN, "--sequence",
+                     "--format", "json"]) == 0
+    second = json.loads(capsys.readouterr().out)["results"][1]
+    assert second["prior_used"] or second["fallback"]  # the second frame was offered the first one's pose
+    assert svc.http.get("/healthz").json()["sessions"] == sessions
 
 
 def test_a_session_tracks_and_falls_back_where_the_prior_disagrees(svc, video):
