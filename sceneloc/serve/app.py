@@ -94,8 +94,9 @@ def create_app(scenes: dict[str, Scene], config: ServeConfig, workers: int, thre
                   lambda: state["dispatcher"].running if "dispatcher" in state else 0)
     metrics.gauge("sceneloc_sessions", "Open sessions.", lambda: len(sessions))
     metrics.gauge("sceneloc_sessions_dropped_total", "Sessions dropped because the limit was reached (the least "
-                  "recently used first).", lambda: sessions.dropped)
-    metrics.gauge("sceneloc_sessions_expired_total", "Sessions expired after their timeout.", lambda: sessions.expired)
+                  "recently used first).", lambda: sessions.dropped, "counter")
+    metrics.gauge("sceneloc_sessions_expired_total", "Sessions expired after their timeout.", lambda: sessions.expired,
+                  "counter")
     metrics.gauge("process_resident_memory_bytes", "Resident memory of the service's process.",
                   metrics_mod.resident_bytes)
     bearer = HTTPBearer(auto_error=False, description="the token given to sceneloc serve --token (or SCENELOC_TOKEN)")

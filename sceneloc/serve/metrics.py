@@ -44,7 +44,7 @@ class Metrics:
         self._lock = threading.Lock()
         self._counters: dict[str, tuple[str, tuple[str, ...], dict]] = {}
         self._hists: dict[str, tuple[str, tuple[str, ...], dict]] = {}
-        self._gauges: dict[str, tuple[str, Callable[[], float]]] = {}
+        self._gauges: dict[str, tuple[str, Callable[[], float], str]] = {}
         self.counter("sceneloc_queries_total", "Localization queries answered (HTTP 200), by scene and status.",
                      ("scene", "status"))
         self.counter("sceneloc_failures_total", "Queries answered without a pose, by scene and reason.",
@@ -65,8 +65,9 @@ class Metrics:
     def histogram(self, name: str, help: str, labels: tuple[str, ...]) -> None:
         self._hists[name] = (help, labels, {})
 
-    def gauge(self, name: str, help: str, read: Callable[[], float]) -> None:
-        self._gauges[name] = (help, read)
+    def gauge(self, name: str, help: str, read: Callable[[], float], kind: str = "gauge") -> None:
+        """A value read when rendered; ``kind`` "counter" for one that only grows (kept elsewhere)."""
+        self._gauges[name] = (help, read, kind)
 
     def inc(self, name: str, *labels: str, by: int = 1) -> None:
         with self._lock:
@@ -99,8 +100,8 @@ class Metrics:
                         cum += c
                         out.append(f"{name}_bucket{_labels((*names, 'le'), (*k, _num(b)))} {cum}")
                     out += [f"{name}_sum{_labels(names, k)} {_num(total)}", f"{name}_count{_labels(names, k)} {cum}"]
-        for name, (help, read) in self._gauges.items():
-            out += [f"# HELP {name} {help}", f"# TYPE {name} gauge", f"{name} {_num(read())}"]
+        for name, (help, read, kind) in self._gauges.items():
+            out += [f"# HELP {name} {help}", f"# TYPE {name} {kind}", f"{name} {_num(read())}"]
         return "\n".join(out) + "\n"
 
 
