@@ -23,7 +23,8 @@ from sceneloc.localization.queries import Query
 from sceneloc.mapping.build import known_pose_options, map_images
 from sceneloc.network.model_file import describe_model
 from sceneloc.runtime import pinned, split_cores
-from sceneloc.scenes.sevenscenes import Scene, load_scene
+from sceneloc.scenes.detect import load_scene
+from sceneloc.scenes.sevenscenes import Scene
 from sceneloc.training.trainer import train
 
 

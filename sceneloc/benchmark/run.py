@@ -20,7 +20,7 @@ from sceneloc.benchmark.report import write_method_files, write_plots, write_rep
 from sceneloc.benchmark.sift import SiftBaseline
 from sceneloc.errors import InputError
 from sceneloc.runtime import cpu_threads, environment
-from sceneloc.scenes.sevenscenes import list_scenes, load_scene
+from sceneloc.scenes.detect import list_scenes, load_scene
 from sceneloc.scenes.synthetic import is_rendered, synth_scene
 
 METHODS = ("sceneloc", "sift")

@@ -11,7 +11,7 @@ from sceneloc.errors import InputError
 from sceneloc.geometry import camera_center
 from sceneloc.mapping.map_folder import describe_map
 from sceneloc.network.model_file import describe_model  # a model file
-from sceneloc.scenes.sevenscenes import is_scene_folder, list_scenes, load_scene
+from sceneloc.scenes.detect import is_scene_folder, list_scenes, load_scene
 
 
 def describe_scene(root: Path) -> dict:

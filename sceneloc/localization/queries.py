@@ -21,7 +21,8 @@ import numpy as np
 from sceneloc.errors import InputError
 from sceneloc.geometry import intrinsics_matrix, scale_intrinsics
 from sceneloc.localization.lens import MapCamera, camera_for_size, lens_record, undistort_opencv
-from sceneloc.scenes.sevenscenes import IMAGE_SUFFIXES, is_scene_folder, load_scene
+from sceneloc.scenes.detect import is_scene_folder, load_scene
+from sceneloc.scenes.sevenscenes import IMAGE_SUFFIXES
 
 _COLOR_RE = re.compile(r"\.color\.(png|jpe?g)$", re.IGNORECASE)
 

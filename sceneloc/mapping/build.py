@@ -22,7 +22,7 @@ import pycolmap
 from sceneloc.errors import InputError
 from sceneloc.mapping import sfm
 from sceneloc.mapping.map_folder import map_document, read_json, write_json
-from sceneloc.scenes.sevenscenes import is_scene_folder, load_scene
+from sceneloc.scenes.detect import is_scene_folder, load_scene
 
 
 @dataclass

@@ -16,7 +16,7 @@ from sceneloc.files import write_bytes_atomic
 from sceneloc.network.model_file import load_model
 from sceneloc.network.predict import predict_coords
 from sceneloc.runtime import pick_device
-from sceneloc.scenes.sevenscenes import load_scene
+from sceneloc.scenes.detect import load_scene
 
 
 def scene_point_cloud(model, scene, max_frames: int = 100, split: str = "train") -> tuple[np.ndarray, np.ndarray]:

@@ -33,7 +33,8 @@ from sceneloc.network.keyframes import (
 )
 from sceneloc.network.model import to_network_input
 from sceneloc.network.predict import resize_for_network
-from sceneloc.scenes.sevenscenes import is_scene_folder, load_scene, read_color
+from sceneloc.scenes.detect import is_scene_folder, load_scene
+from sceneloc.scenes.sevenscenes import read_color
 
 # the nearest other keyframes, whose corners a keyframe's corners are matched with to triangulate them: 5 gave
 # nearly all the points and precision of 8 (docs/method.md, "Figures behind the code")

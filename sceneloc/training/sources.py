@@ -15,7 +15,8 @@ from sceneloc.errors import InputError
 from sceneloc.geometry import scale_intrinsics
 from sceneloc.mapping.build import known_pose_options, map_images
 from sceneloc.mapping.map_folder import load_map, map_lenses
-from sceneloc.scenes.sevenscenes import is_scene_folder, load_scene, read_color
+from sceneloc.scenes.detect import is_scene_folder, load_scene
+from sceneloc.scenes.sevenscenes import read_color
 from sceneloc.training.trainset import SPARSE_CELL, TrainingSet, gray, resize, training_size
 
 
