@@ -132,3 +132,23 @@ def _replace(path, lineno: int, text: str) -> None:
     lines = path.read_text().splitlines()
     lines[lineno - 1] = text
     path.write_text("\n".join(lines) + "\n")
+
+
+@pytest.mark.slow
+def test_a_model_trained_on_the_layout_localizes_back_to_ground_truth(tiny_scene, tmp_path):
+    """The pose convention end to end: train on the Cambridge copy (no depth: points triangulated from its
+    poses), localize its test frames, compare with the renderer's ground truth."""
+    import sceneloc
+    from sceneloc.geometry import pose_error
+
+    root = write_cambridge(load_7scenes(tiny_scene), tmp_path / "Landmark")
+    model = tmp_path / "m.pt"
+    sceneloc.train(root, model, minutes=None, iterations=150, device="cpu", progress=False, seed=0)
+    scene = load_scene(root)
+    loc = sceneloc.Localizer(model, device="cpu")
+    gt = load_7scenes(tiny_scene)
+    dt = []
+    for f, g in zip(scene.test[::3], gt.test[::3]):
+        r = loc.localize(scene.load_color(f), K=scene.K)
+        dt.append(pose_error(r.cam_from_world, g.cam_from_world)[0] if r.cam_from_world is not None else np.inf)
+    assert np.median(dt) < 0.05, dt  # a mirrored or inverted convention would put it metres off
