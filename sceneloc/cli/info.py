@@ -11,12 +11,12 @@ from sceneloc.errors import InputError
 from sceneloc.geometry import camera_center
 from sceneloc.mapping.map_folder import describe_map
 from sceneloc.network.model_file import describe_model  # a model file
-from sceneloc.scenes.detect import is_scene_folder, list_scenes, load_scene
+from sceneloc.scenes.detect import is_scene_folder, list_scenes, load_scene, scene_layout
 
 
 def describe_scene(root: Path) -> dict:
     scene = load_scene(root)
-    info = scene.summary()
+    info = {"layout": scene_layout(root), **scene.summary()}
     centers = np.array([camera_center(f.cam_from_world) for f in scene.train + scene.test])
     info["camera_centers_min_m"] = centers.min(0).round(3).tolist()
     info["camera_centers_max_m"] = centers.max(0).round(3).tolist()

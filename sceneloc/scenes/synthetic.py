@@ -25,7 +25,9 @@ from tqdm import tqdm
 from sceneloc.errors import InputError
 from sceneloc.geometry import intrinsics_matrix, invert_rigid, look_at
 from sceneloc.runtime import cpu_threads
-from sceneloc.scenes.sevenscenes import write_frame, write_scene_files
+from sceneloc.scenes.cambridge import write_cambridge
+from sceneloc.scenes.sevenscenes import load_scene, write_frame, write_scene_files
+from sceneloc.scenes.twelvescenes import write_twelve
 
 GENERATOR_VERSION = 2  # 2: embree queried directly (edge pixels may pick the other face)
 TEXEL_M = 0.004  # texture resolution: about 2 px per texel at 1 m for a 640x480, f=525 camera
@@ -148,8 +150,11 @@ def _box(lo, hi) -> trimesh.Trimesh:
     return trimesh.creation.box(bounds=np.stack([lo, hi]))
 
 
-def make_room(seed: int = 0, size=(4.0, 4.0, 2.5)) -> Room:
-    """A seeded room with furniture along the walls, leaving the centre free for cameras."""
+def make_room(seed: int = 0, size=(4.0, 4.0, 2.5), texture_seed: int | None = None) -> Room:
+    """A seeded room with furniture along the walls, leaving the centre free for cameras.
+
+    ``texture_seed`` (default: the layout's own random stream) gives the same layout other textures and lights:
+    two rooms that only their appearance tells apart (the hard case of scene selection)."""
     rng = np.random.default_rng(seed)
     sx, sy, sz = (np.asarray(size, float) * rng.uniform(0.93, 1.07, 3)) if seed else np.asarray(size, float)
     hx, hy = sx / 2, sy / 2
@@ -202,7 +207,8 @@ def make_room(seed: int = 0, size=(4.0, 4.0, 2.5)) -> Room:
         cyl = trimesh.creation.cylinder(radius=r, height=h, sections=16)
         cyl.apply_translation([cx, cy, h / 2])
         parts.append(cyl)
-    return _texture_room(rng, parts, np.array([sx, sy, sz]))
+    appearance = rng if texture_seed is None else np.random.default_rng([texture_seed, 7919])
+    return _texture_room(appearance, parts, np.array([sx, sy, sz]))
 
 
 def _texture_room(rng, parts: list[trimesh.Trimesh], extent: np.ndarray) -> Room:
@@ -347,16 +353,19 @@ def add_nuisance(rng: np.random.Generator, rgb: np.ndarray, gain: float) -> np.n
 
 # --- writing a scene -------------------------------------------------------------------------------
 
+LAYOUT_WRITERS = {"7scenes": None, "cambridge": write_cambridge, "12scenes": write_twelve}
+
 
 _WORKER_ROOM: dict = {}
 
 
-def _make_room(seed: int, room_size) -> Room:
-    return make_room(seed) if room_size is None else make_room(seed, room_size)
+def _make_room(seed: int, room_size, texture_seed: int | None = None) -> Room:
+    return make_room(seed, texture_seed=texture_seed) if room_size is None else \
+        make_room(seed, room_size, texture_seed=texture_seed)
 
 
-def _worker_init(seed: int, room_size) -> None:
-    _WORKER_ROOM["room"] = _make_room(seed, room_size)
+def _worker_init(seed: int, room_size, texture_seed: int | None) -> None:
+    _WORKER_ROOM["room"] = _make_room(seed, room_size, texture_seed)
 
 
 def _worker_render(task) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -365,7 +374,7 @@ def _worker_render(task) -> list[tuple[np.ndarray, np.ndarray]]:
 
 
 def _rendered(room: Room, seed: int, room_size, K: np.ndarray, width: int, height: int,
-              seq_poses: list[list[np.ndarray]], workers: int):
+              seq_poses: list[list[np.ndarray]], workers: int, texture_seed: int | None = None):
     """Yield (sequence, frame, rgb, depth) in order; ``workers`` > 1 renders chunks in that many processes
     (ray casting is single-threaded; each process builds the same seeded room)."""
     if workers <= 1:
@@ -380,7 +389,7 @@ def _rendered(room: Room, seed: int, room_size, K: np.ndarray, width: int, heigh
         for i0 in range(0, len(poses), chunk):
             tasks.append((K, width, height, poses[i0:i0 + chunk]))
             keys.append((s, i0))
-    with mp.get_context("spawn").Pool(workers, initializer=_worker_init, initargs=(seed, room_size)) as pool:
+    with mp.get_context("spawn").Pool(workers, initializer=_worker_init, initargs=(seed, room_size, texture_seed)) as pool:
         for (s, i0), frames in zip(keys, pool.imap(_worker_render, tasks)):
             for j, (rgb, depth) in enumerate(frames):
                 yield s, i0 + j, rgb, depth
@@ -403,23 +412,28 @@ def is_rendered(folder: str | Path, **params) -> bool:
 def synth_scene(out: str | Path, frames: int = 300, train_seqs: int = 2, test_seqs: int = 1, width: int = 640,
                 height: int = 480, seed: int = 0, nuisance: bool = False, focal: float | None = None,
                 overwrite: bool = False, progress: bool = True, room_size: tuple[float, float, float] | None = None,
-                workers: int | None = None) -> Path:
+                workers: int | None = None, texture_seed: int | None = None, layout: str = "7scenes") -> Path:
     """Render a synthetic scene into ``out`` in the 7-Scenes layout (plus intrinsics files).
 
     The scene is written to a temporary folder beside ``out`` and renamed at the end, so an interrupted
     run leaves no half-written scene. ``workers`` processes render in parallel (default: one per core for
-    scenes of 200 frames or more, else 1); the result is the same either way. Returns the scene folder.
+    scenes of 200 frames or more, else 1); the result is the same either way. ``texture_seed`` re-textures
+    the layout of ``seed`` (:func:`make_room`). ``layout`` writes the scene as 7-Scenes (the default),
+    ``cambridge`` (no depth; :func:`sceneloc.scenes.cambridge.write_cambridge`) or ``12scenes``
+    (:func:`sceneloc.scenes.twelvescenes.write_twelve`). Returns the scene folder.
     """
     out = Path(out)
     if frames < 1 or train_seqs < 0 or test_seqs < 0 or train_seqs + test_seqs < 1:
         raise InputError("synth: need --frames >= 1 and at least one sequence")
     if width < 16 or height < 16:
         raise InputError(f"synth: image size {width}x{height} is too small (at least 16x16)")
+    if layout not in LAYOUT_WRITERS:
+        raise InputError(f"synth: --layout must be one of {', '.join(LAYOUT_WRITERS)}, not {layout!r}")
     if out.exists() and any(out.iterdir()) and not overwrite:
         raise InputError(f"{out}: folder exists and is not empty (pass --overwrite to replace it)")
     f = focal if focal else 525.0 * width / 640.0
     K = intrinsics_matrix(f, f, width / 2, height / 2)
-    room = _make_room(seed, room_size)
+    room = _make_room(seed, room_size, texture_seed)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
     try:
@@ -432,7 +446,8 @@ def synth_scene(out: str | Path, frames: int = 300, train_seqs: int = 2, test_se
         for s in range(seqs):
             (tmp / f"seq-{s + 1:02d}").mkdir()
         bar = tqdm(total=frames * seqs, desc="synth: rendering", unit="frame", disable=not progress)
-        for s, i, rgb, depth in _rendered(room, seed, room_size, K, width, height, seq_poses, min(workers, frames * seqs)):
+        for s, i, rgb, depth in _rendered(room, seed, room_size, K, width, height, seq_poses, min(workers, frames * seqs),
+                                     texture_seed):
             if nuisance and s >= train_seqs:  # in frame order, so the noise is the same whatever the workers
                 rgb = add_nuisance(rngs[s], rgb, gains[s][i])
             write_frame(tmp / f"seq-{s + 1:02d}", i, rgb, depth, seq_poses[s][i])
@@ -441,8 +456,19 @@ def synth_scene(out: str | Path, frames: int = 300, train_seqs: int = 2, test_se
         write_scene_files(tmp, range(train_seqs), range(train_seqs, seqs), K, depth_K=K)
         meta = {"generator": "sceneloc.scenes.synthetic", "version": GENERATOR_VERSION, "seed": seed, "frames_per_sequence": frames,
                 "train_sequences": train_seqs, "test_sequences": test_seqs, "width": width, "height": height,
-                "nuisance": nuisance, "room_extent_m": room.extent.round(4).tolist()}
+                "nuisance": nuisance, "room_extent_m": room.extent.round(4).tolist(), "texture_seed": texture_seed,
+                "layout": layout}
         (tmp / "synth.json").write_text(json.dumps(meta, indent=2) + "\n")
+        if layout != "7scenes":  # rendered as 7-Scenes, then rewritten in the other layout beside it
+            converted = tmp.with_name(tmp.name + "-" + layout)
+            try:
+                LAYOUT_WRITERS[layout](load_scene(tmp), converted)
+                shutil.copy(tmp / "synth.json", converted / "synth.json")
+            except BaseException:
+                shutil.rmtree(converted, ignore_errors=True)
+                raise
+            shutil.rmtree(tmp)
+            tmp = converted
         if out.exists():
             shutil.rmtree(out)
         os.replace(tmp, out)
