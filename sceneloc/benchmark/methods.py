@@ -25,7 +25,7 @@ from sceneloc.network.model_file import describe_model
 from sceneloc.runtime import pinned, split_cores
 from sceneloc.scenes.detect import load_scene
 from sceneloc.scenes.sevenscenes import Scene
-from sceneloc.training.trainer import train
+from sceneloc.training.trainer import checkpoint_path, train
 
 
 @dataclass
@@ -56,7 +56,7 @@ def _localize_all(scene: Scene, run: MethodRun, localize_fn, progress: bool) -> 
 def run_sceneloc(scene: Scene, train_source: Path, model_path: Path, reuse: bool, minutes: float | None,
                  iterations: int | None, device: str, progress: bool, extra_build_s: float = 0.0,
                  threads: int | None = None, before_queries=None, precision: str = "auto",
-                 refine: str = "auto") -> list[MethodRun]:
+                 refine: str = "auto", resume: bool = False, train_options: dict | None = None) -> list[MethodRun]:
     """Train (or reuse) a model, then localize every test frame. ``before_queries()`` runs between the two.
 
     Where the queries refine with keyframes, the network's own poses are scored too, as a second run
@@ -74,9 +74,13 @@ def run_sceneloc(scene: Scene, train_source: Path, model_path: Path, reuse: bool
             run.notes.append(f"model reused from {model_path}; its file records no training time")
     else:
         t0 = time.perf_counter()
-        train(train_source, model_path, minutes=minutes, iterations=iterations, device=device, progress=progress,
-              threads=threads)
-        run.build_s = time.perf_counter() - t0 + extra_build_s
+        resumed = resume and checkpoint_path(model_path).exists()
+        result = train(train_source, model_path, minutes=minutes, iterations=iterations, device=device,
+                       progress=progress, threads=threads, resume=resumed, **(train_options or {}))
+        # resumed: the training's own seconds (they include the part before the interruption)
+        run.build_s = (result.seconds if resumed else time.perf_counter() - t0) + extra_build_s
+        if resumed:
+            run.notes.append("training resumed from its checkpoint after the first attempt was interrupted")
     run.map_bytes = model_path.stat().st_size
     if before_queries is not None:
         before_queries()

@@ -104,6 +104,12 @@ def report_markdown(report: dict) -> str:
     for method, e in report["average"].items():
         n = len(report["scenes"])
         lines.append(row(f"**average ({n} scene{'s' if n != 1 else ''})**", method, e))
+    if report.get("failed_scenes"):
+        lines += ["", "Failed scenes (not in the averages):"] + [f"- {k}: {v}" for k, v in report["failed_scenes"].items()]
+    if (report["config"].get("cluster") or {}).get("address"):
+        c = report["config"]["cluster"]
+        lines += ["", f"Ray cluster {c['address']}: {c['nodes']} node(s), {c['cpus']} cores, "
+                      f"{c['cores_per_scene']} per scene."]
     if report.get("notes"):
         lines += ["", "Notes:"] + [f"- {n}" for n in report["notes"]]
     env = report["environment"]

@@ -2,10 +2,13 @@
 from __future__ import annotations
 
 import argparse
+import json
+import sys
 from pathlib import Path
 
 from sceneloc.benchmark.run import METHODS, PARALLEL_MIN_CORES, run_benchmark
 from sceneloc.cli.common import add_device_argument
+from sceneloc.errors import InputError
 from sceneloc.localization.localizer import PRECISIONS, REFINEMENTS
 
 
@@ -45,8 +48,20 @@ def add_parser(sub) -> None:
                    help="sceneloc's query encoder (as `sceneloc localize --precision`)")
     p.add_argument("--refine", choices=REFINEMENTS, default="auto",
                    help="sceneloc's last step (as `sceneloc localize --refine`)")
+    add_cluster_arguments(p)
+    p.add_argument("--checkpoint-minutes", type=float, default=None,
+                   help="minutes between sceneloc's training checkpoints (a retried Ray task resumes from the last)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=run)
+
+
+def add_cluster_arguments(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("many scenes on Ray (pip install 'sceneloc[cluster]')")
+    g.add_argument("--cluster", default=None, metavar="auto|local|ADDRESS",
+                   help="run each scene as a Ray task: local = a Ray cluster on this machine, auto = the running one "
+                        "(ray start) or else local, or a cluster's address HOST:PORT; default: one scene after another")
+    g.add_argument("--cores-per-scene", type=int, default=None,
+                   help="cores each scene's task asks Ray for (default: the cluster's cores over the scenes)")
 
 
 def _split(s: str | None) -> list[str] | None:
@@ -58,6 +73,15 @@ def run(args) -> int:
                            minutes=args.minutes, iterations=args.iterations, poses=args.poses, models=args.models,
                            device=args.device, sfm_mapper=args.sfm_mapper, synthetic=args.synthetic, frames=args.frames, width=args.width,
                            height=args.height, seed=args.seed, progress=not args.quiet, parallel=getattr(args, "parallel", None),
-                           precision=args.precision, refine=args.refine)
+                           precision=args.precision, refine=args.refine, cluster=args.cluster,
+                           cores_per_scene=args.cores_per_scene,
+                           train_options={"checkpoint_minutes": args.checkpoint_minutes} if args.checkpoint_minutes else None)
     print(Path(args.out, "report.md").read_text())
+    report = json.loads(Path(args.out, "report.json").read_text())
+    failed = report.get("failed_scenes") or {}
+    if failed:
+        for name, why in failed.items():
+            print(f"sceneloc: scene {name} failed: {why}", file=sys.stderr)
+        raise InputError(f"{len(failed)} of {len(report['config']['scenes'])} scenes failed (see above; the report "
+                         f"holds the others: {Path(args.out, 'report.md')})")
     return 0

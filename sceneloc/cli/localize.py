@@ -1,10 +1,12 @@
-"""``sceneloc localize MODEL IMAGE...``: camera poses of photos from a trained model."""
+"""``sceneloc localize MODEL IMAGE...``: camera poses of photos from a trained model, or from a folder of models
+(one per scene: the scene is picked per image, :mod:`sceneloc.localization.selection`)."""
 from __future__ import annotations
 
 import argparse
 import json
 import math
 import sys
+from pathlib import Path
 
 import torch
 from tqdm import tqdm
@@ -20,8 +22,9 @@ from sceneloc.localization.localizer import (
     REFINEMENTS,
     Localizer,
 )
-from sceneloc.localization.output import table, to_json, txt_lines
+from sceneloc.localization.output import selection_json, table, to_json, txt_lines
 from sceneloc.localization.queries import CameraOption, gather_queries, parse_intrinsics
+from sceneloc.localization.selection import DEFAULT_TOP_K, SceneSelector
 
 
 def add_parser(sub) -> None:
@@ -29,7 +32,8 @@ def add_parser(sub) -> None:
                        description="Localize images with a trained sceneloc model: scene coordinates, RANSAC PnP, "
                                    "refinement. Output format: docs/formats/localization_output.md.",
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("model", help="model file written by `sceneloc train`")
+    p.add_argument("model", help="model file written by `sceneloc train`, or a folder of <scene>.pt models (the "
+                                 "scene is picked per image)")
     p.add_argument("images", nargs="+", metavar="IMAGE",
                    help="image files, folders of images, 7-Scenes sequence folders (colour frames) or scene folders "
                         "(test split)")
@@ -60,6 +64,9 @@ def add_parser(sub) -> None:
     p.add_argument("--refine", choices=REFINEMENTS, default="auto",
                    help="auto = refine each pose with ORB matches against the model's keyframes where it has them "
                         "(more precise, and finds poses the network missed), none = the network's pose only")
+    p.add_argument("--top-scenes", type=int, default=DEFAULT_TOP_K,
+                   help="with a folder of models: localize in this many scenes best ranked by their keyframes' "
+                        "descriptors, keep the best verified pose")
     add_device_argument(p)
     p.set_defaults(func=run)
 
@@ -80,19 +87,17 @@ def run(args) -> int:
     queries = gather_queries(args.images)
     if not 0 <= args.min_inlier_ratio < 1:
         raise InputError(f"--min-inlier-ratio {args.min_inlier_ratio:g}: must be in [0, 1)")
-    loc = Localizer(args.model, device=args.device, threshold_px=args.threshold, iterations=args.iterations,
-                    min_inlier_ratio=args.min_inlier_ratio, camera=camera, precision=args.precision,
-                    refine=args.refine, lens=args.camera)
-    results = []
+    options = dict(device=args.device, threshold_px=args.threshold, iterations=args.iterations,
+                   min_inlier_ratio=args.min_inlier_ratio, camera=camera, precision=args.precision,
+                   refine=args.refine, lens=args.camera)
     show = len(queries) > 1 and sys.stderr.isatty()
+    if Path(args.model).is_dir():
+        return _run_selection(args, queries, options, fmt, show)
+    loc = Localizer(args.model, **options)
+    results = []
     for q in tqdm(queries, desc="localize", unit="img", disable=not show):
         results.append(loc.localize(q.path, name=q.name, query=q))
-    bad = [r for r in results if r.bad_input]
-    if len(bad) == len(results):
-        more = f" (and {len(bad) - 1} more images failed the same way or similarly)" if len(bad) > 1 else ""
-        raise InputError(f"{bad[0].reason}{more}")
-    for r in bad:
-        print(f"sceneloc: warning: {r.reason}", file=sys.stderr)
+    _check_bad_input(results)
     n_ok = sum(r.ok for r in results)
     if args.out:
         text = json.dumps(to_json(results, args.model, args.threshold, loc.precision, loc.refine), indent=1) + "\n" if fmt == "json" else \
@@ -107,3 +112,38 @@ def run(args) -> int:
         print(table(results))
         print(f"localized {n_ok}/{len(results)} images")
     return 0
+
+
+def _run_selection(args, queries, options: dict, fmt: str, show: bool) -> int:
+    selector = SceneSelector(args.model, top_k=args.top_scenes, **options)
+    selections = [selector.localize(q.path, name=q.name, query=q)
+                  for q in tqdm(queries, desc="localize", unit="img", disable=not show)]
+    results = [s.result for s in selections]
+    scenes = [s.scene for s in selections]
+    _check_bad_input(results)
+    first = next(iter(selector.localizers.values()))
+
+    def as_json() -> str:
+        return json.dumps(selection_json(selections, args.model, selector.scenes, args.threshold, selector.top_k,
+                                         first.precision, first.refine), indent=1) + "\n"
+    n_ok = sum(s.ok for s in selections)
+    if args.out:
+        write_text_atomic(args.out, as_json() if fmt == "json" else "".join(x + "\n" for x in txt_lines(results, scenes)))
+        print(f"localized {n_ok}/{len(results)} images in {len(selector.scenes)} scenes -> {args.out}")
+    elif args.format == "json":
+        print(as_json(), end="")
+    elif args.format == "txt":
+        print("\n".join(txt_lines(results, scenes)))
+    else:
+        print(table(results, scenes))
+        print(f"localized {n_ok}/{len(results)} images in {len(selector.scenes)} scenes")
+    return 0
+
+
+def _check_bad_input(results) -> None:
+    bad = [r for r in results if r.bad_input]
+    if len(bad) == len(results):
+        more = f" (and {len(bad) - 1} more images failed the same way or similarly)" if len(bad) > 1 else ""
+        raise InputError(f"{bad[0].reason}{more}")
+    for r in bad:
+        print(f"sceneloc: warning: {r.reason}", file=sys.stderr)

@@ -9,11 +9,11 @@ import argparse
 import sys
 import traceback
 
-from sceneloc.cli import benchmark, export, info, localize, map, synth, train
+from sceneloc.cli import benchmark, export, info, localize, map, synth, train, train_all
 from sceneloc.cli.common import Parser
 from sceneloc.errors import InputError
 
-COMMANDS = (synth, info, map, train, localize, export, benchmark)  # in the order --help lists them
+COMMANDS = (synth, info, map, train, train_all, localize, export, benchmark)  # in the order --help lists them
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,0 +1,87 @@
+"""Scene selection over a folder of models: the right scene per image, "no scene" for an image of none."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+import sceneloc
+from sceneloc.errors import InputError
+from sceneloc.geometry import pose_error
+from sceneloc.localization.selection import SceneSelector, model_files
+from sceneloc.scenes.detect import load_scene
+from sceneloc.scenes.synthetic import synth_scene
+
+FAST = dict(crop=64, batch=8, scale=1.0, progress=False, device="cpu")
+ROOM = dict(frames=20, train_seqs=2, test_seqs=1, width=160, height=120, progress=False)
+
+
+@pytest.fixture(scope="module")
+def rooms(tmp_path_factory):
+    """Two rooms of other layouts, each with its model in one folder, and a third room no model knows."""
+    root = tmp_path_factory.mktemp("sel")
+    models = root / "models"
+    for name, seed in (("alpha", 11), ("beta", 12)):
+        synth_scene(root / "data" / name, seed=seed, **ROOM)
+        sceneloc.train(root / "data" / name, models / f"{name}.pt", minutes=None, iterations=120, seed=0, **FAST)
+    synth_scene(root / "unknown", seed=13, **ROOM)
+    return root
+
+
+def test_model_files(tmp_path):
+    with pytest.raises(InputError, match="no model files"):
+        model_files(tmp_path)
+    (tmp_path / "a.pt.ckpt").write_bytes(b"x")
+    with pytest.raises(InputError, match="no model files"):
+        model_files(tmp_path)
+    with pytest.raises(InputError, match="no such folder"):
+        model_files(tmp_path / "nope")
+
+
+@pytest.mark.slow
+def test_each_image_goes_to_its_scene_and_an_unknown_room_to_none(rooms):
+    selector = SceneSelector(rooms / "models", top_k=2, device="cpu")
+    assert selector.scenes == ["alpha", "beta"]
+    # training views: this is about choosing the scene; the keyframes (training views) then pin the pose, where
+    # test views would also measure how well a 120-step model generalises
+    right, wrong, picked, frames = 0, 0, 0, 0
+    for name in ("alpha", "beta"):
+        scene = load_scene(rooms / "data" / name)
+        for f in scene.train[::5]:
+            frames += 1
+            s = selector.localize(f.color_path, query=None, name=f.name)
+            assert [c["scene"] for c in s.candidates] and len(s.candidates) == 2
+            if s.scene is None:
+                continue
+            picked += 1
+            if s.scene == name:
+                right += 1
+                assert pose_error(s.result.cam_from_world, f.cam_from_world)[0] < 0.1
+            else:
+                wrong += 1
+    assert picked >= 0.8 * frames and wrong == 0, (frames, picked, right, wrong)
+    unknown = load_scene(rooms / "unknown")
+    nones = [selector.localize(f.color_path).scene is None for f in unknown.test[::4]]
+    assert np.mean(nones) >= 0.8, nones
+    r = selector.localize(unknown.test[0].color_path)
+    if r.scene is None:
+        assert r.result.status == "failed" and r.result.reason.startswith("no scene")
+
+
+@pytest.mark.slow
+def test_cli_reports_the_scene(rooms, tmp_path):
+    frames = [str(p) for p in sorted((rooms / "data" / "beta" / "seq-01").glob("*.color.png"))[::8]]
+    out = tmp_path / "poses.json"
+    r = subprocess.run([sys.executable, "-m", "sceneloc", "localize", str(rooms / "models"), *frames, "--out", str(out),
+                        "--device", "cpu"], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr[-2000:]
+    d = json.loads(out.read_text())
+    assert d["scenes"] == ["alpha", "beta"] and d["images"] == 3
+    assert all(x["scene"] in ("beta", None) for x in d["results"]) and any(x["scene"] == "beta" for x in d["results"])
+    txt = tmp_path / "poses.txt"
+    r = subprocess.run([sys.executable, "-m", "sceneloc", "localize", str(rooms / "models"), *frames, "--out", str(txt),
+                        "--device", "cpu"], capture_output=True, text=True)
+    assert r.returncode == 0 and all(line.split()[-1] == "beta" for line in txt.read_text().splitlines())
