@@ -136,7 +136,9 @@ def _replace(path, lineno: int, text: str) -> None:
 @pytest.mark.slow
 def test_a_model_trained_on_the_layout_localizes_back_to_ground_truth(tiny_scene, tmp_path):
     """The pose convention end to end: train on the Cambridge copy (no depth: points triangulated from its
-    poses), localize its test frames, compare with the renderer's ground truth."""
+    poses), localize its frames, compare with the renderer's ground truth read by the 7-Scenes reader. Training
+    views (pinned by the keyframes) rather than test views: a 150-step model at 160x120 verifies few of those,
+    and the convention is the question here."""
     import sceneloc
     from sceneloc.geometry import pose_error
 
@@ -147,10 +149,9 @@ def test_a_model_trained_on_the_layout_localizes_back_to_ground_truth(tiny_scene
     loc = sceneloc.Localizer(model, device="cpu")
     gt = load_7scenes(tiny_scene)
     dt = []
-    for f, g in zip(scene.test[::2], gt.test[::2]):
+    for f, g in zip(scene.train[::6], gt.train[::6]):
         r = loc.localize(scene.load_color(f), K=scene.K)
         if r.status == "ok":
             dt.append(pose_error(r.cam_from_world, g.cam_from_world)[0])
-    # a 150-step model at 160x120 leaves many frames unverified; a mirrored or inverted convention would leave
-    # none, or put the verified ones metres off
-    assert len(dt) >= 3 and np.median(dt) < 0.05 and max(dt) < 0.15, dt
+    # a mirrored or inverted convention would verify none, or put them metres off
+    assert len(dt) >= 6 and np.median(dt) < 0.02 and max(dt) < 0.1, dt
