@@ -73,6 +73,8 @@ def test_cluster_run_gives_the_serial_run_s_pose_files(cluster, two_rooms, tmp_p
     assert files == sorted(p.name for p in (tmp_path / "ray").glob("poses_*.txt")) and len(files) == 6
     for name in files:
         a, b = _poses(tmp_path / "serial" / name), _poses(tmp_path / "ray" / name)
+        if name in ("poses_room_a_sceneloc.txt", "poses_room_a_sift.txt"):  # (the 30-step network alone may fail all)
+            assert a, f"{name}: nothing localized, nothing compared"
         if name.startswith("poses_room_a_sceneloc"):  # depth-trained with a fixed seed: bit for bit
             assert set(a) == set(b), name
             for k in a:
@@ -80,10 +82,11 @@ def test_cluster_run_gives_the_serial_run_s_pose_files(cluster, two_rooms, tmp_p
             continue
         # pycolmap's RANSAC (the sift map's verification, the sift queries, room_b's triangulation that its
         # sceneloc model trains on) draws differently from run to run, serial or not: the same poses within 2 cm
+        # (a 30-step model on 12 depthless views may localize nothing in either run)
         both = set(a) & set(b)
         assert len(both) >= 0.8 * max(len(a), len(b)), (name, len(a), len(b))
-        gaps = [np.linalg.norm(a[k][4:] - b[k][4:]) for k in both]
-        assert np.median(gaps) < 0.02, (name, np.median(gaps))
+        if both:
+            assert np.median([np.linalg.norm(a[k][4:] - b[k][4:]) for k in both]) < 0.02, name
     for scene in ("room_a", "room_b"):  # the model came back to the driver and was written where a serial run puts it
         assert (tmp_path / "ray" / "models" / f"{scene}.pt").read_bytes() == \
             (tmp_path / "ray" / "work" / scene / "model" / f"{scene}.pt").read_bytes()
