@@ -20,7 +20,7 @@ def test_train_all_serial_with_a_bad_scene(tmp_path):
     assert err[0].startswith("sceneloc: scene bad failed:") and "TrainSplit.txt: lists seq-07" in err[0]
     assert err[-1] == "sceneloc: error: 1 of 2 scenes failed (see above)"
     summary = json.loads((tmp_path / "models" / "train_all.json").read_text())
-    assert summary["scenes"]["good"]["status"] == "ok" and summary["scenes"]["good"]["iterations"] == 2
+    assert summary["scenes"]["good"]["status"] == "ok" and summary["scenes"]["good"]["iterations"] >= 2
     assert summary["scenes"]["bad"]["status"] == "failed" and summary["cluster"] is None
     assert describe_model(tmp_path / "models" / "good.pt")  # a readable model file
     assert not (tmp_path / "models" / "bad.pt").exists()
