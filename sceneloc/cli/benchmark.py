@@ -13,7 +13,7 @@ from sceneloc.localization.localizer import PRECISIONS, REFINEMENTS
 
 
 def add_parser(sub) -> None:
-    p = sub.add_parser("benchmark", help="score sceneloc and a SIFT baseline on 7-Scenes-format scenes",
+    p = sub.add_parser("benchmark", help="score sceneloc and a SIFT baseline on scenes (7-Scenes, 12-Scenes, Cambridge)",
                        description="Train/map each method on the training split of every scene, localize every test "
                                    "frame and score against the ground truth. With no DATA (or --synthetic) it "
                                    "renders the default synthetic scene into OUT/synthetic first.",

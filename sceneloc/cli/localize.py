@@ -28,7 +28,7 @@ from sceneloc.localization.selection import DEFAULT_TOP_K, SceneSelector
 
 
 def add_parser(sub) -> None:
-    p = sub.add_parser("localize", help="camera poses of photos from a trained model",
+    p = sub.add_parser("localize", help="camera poses of photos from a trained model (or a folder of models)",
                        description="Localize images with a trained sceneloc model: scene coordinates, RANSAC PnP, "
                                    "refinement. Output format: docs/formats/localization_output.md.",
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)

@@ -7,7 +7,7 @@ from sceneloc.scenes.synthetic import synth_scene
 
 
 def add_parser(sub) -> None:
-    p = sub.add_parser("synth", help="render a synthetic scene in 7-Scenes format",
+    p = sub.add_parser("synth", help="render a synthetic scene (7-Scenes, 12-Scenes or Cambridge layout)",
                        description="Render a synthetic indoor scene (exact depth and poses) in the 7-Scenes layout.",
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("out", help="output scene folder")
