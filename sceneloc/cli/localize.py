@@ -1,10 +1,13 @@
-"""``sceneloc localize MODEL IMAGE...``: camera poses of photos from a trained model."""
+"""``sceneloc localize MODEL IMAGE...``: camera poses of photos from a trained model, or from a folder of models
+(one per scene: the scene is picked per image, :mod:`sceneloc.localization.selection`)."""
 from __future__ import annotations
 
 import argparse
 import json
 import math
 import sys
+import uuid
+from pathlib import Path
 
 import torch
 from tqdm import tqdm
@@ -18,18 +21,22 @@ from sceneloc.localization.localizer import (
     DEFAULT_THRESHOLD_PX,
     PRECISIONS,
     REFINEMENTS,
+    LocalizationResult,
     Localizer,
 )
-from sceneloc.localization.output import table, to_json, txt_lines
+from sceneloc.localization.output import selection_json, table, to_json, txt_lines
 from sceneloc.localization.queries import CameraOption, gather_queries, parse_intrinsics
+from sceneloc.localization.selection import DEFAULT_TOP_K, SceneSelector
+from sceneloc.localization.tracking import localize_sequence
 
 
 def add_parser(sub) -> None:
-    p = sub.add_parser("localize", help="camera poses of photos from a trained model",
+    p = sub.add_parser("localize", help="camera poses of photos from a trained model (or a folder of models)",
                        description="Localize images with a trained sceneloc model: scene coordinates, RANSAC PnP, "
                                    "refinement. Output format: docs/formats/localization_output.md.",
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("model", help="model file written by `sceneloc train`")
+    p.add_argument("model", help="model file written by `sceneloc train`, or a folder of <scene>.pt models (the "
+                                 "scene is picked per image); with --server: the scene's name on the service")
     p.add_argument("images", nargs="+", metavar="IMAGE",
                    help="image files, folders of images, 7-Scenes sequence folders (colour frames) or scene folders "
                         "(test split)")
@@ -60,8 +67,24 @@ def add_parser(sub) -> None:
     p.add_argument("--refine", choices=REFINEMENTS, default="auto",
                    help="auto = refine each pose with ORB matches against the model's keyframes where it has them "
                         "(more precise, and finds poses the network missed), none = the network's pose only")
+    p.add_argument("--sequence", action="store_true",
+                   help="the images are consecutive frames of one camera, in the order given: each is localized "
+                        "with a motion prior from the poses before it (falling back to full relocalization where "
+                        "the prior disagrees), as the service does in a session")
+    p.add_argument("--server", metavar="URL", help="localize on a running `sceneloc serve` (e.g. http://127.0.0.1:8000) "
+                                                   "instead of loading the model here; MODEL is then the scene's name")
+    p.add_argument("--token", help=f"bearer token for --server (default: the {TOKEN_ENV} environment variable)")
+    p.add_argument("--top-scenes", type=int, default=DEFAULT_TOP_K,
+                   help="with a folder of models: localize in this many scenes best ranked by their keyframes' "
+                        "descriptors, keep the best verified pose")
     add_device_argument(p)
     p.set_defaults(func=run)
+
+
+TOKEN_ENV = "SCENELOC_TOKEN"
+# what a service decides for itself: with --server these must keep their defaults
+_LOCAL_ONLY = {"threshold": DEFAULT_THRESHOLD_PX, "iterations": None, "min_inlier_ratio": DEFAULT_MIN_INLIER_RATIO,
+               "threads": None, "precision": "auto", "refine": "auto", "camera": "auto", "device": "auto"}
 
 
 def run(args) -> int:
@@ -80,30 +103,112 @@ def run(args) -> int:
     queries = gather_queries(args.images)
     if not 0 <= args.min_inlier_ratio < 1:
         raise InputError(f"--min-inlier-ratio {args.min_inlier_ratio:g}: must be in [0, 1)")
-    loc = Localizer(args.model, device=args.device, threshold_px=args.threshold, iterations=args.iterations,
-                    min_inlier_ratio=args.min_inlier_ratio, camera=camera, precision=args.precision,
-                    refine=args.refine, lens=args.camera)
-    results = []
+    options = dict(device=args.device, threshold_px=args.threshold, iterations=args.iterations,
+                   min_inlier_ratio=args.min_inlier_ratio, camera=camera, precision=args.precision,
+                   refine=args.refine, lens=args.camera)
     show = len(queries) > 1 and sys.stderr.isatty()
-    for q in tqdm(queries, desc="localize", unit="img", disable=not show):
-        results.append(loc.localize(q.path, name=q.name, query=q))
+    if args.server:
+        results, settings, extra = *_on_server(args, queries, show), {"server": args.server, "scene": args.model}
+    else:
+        if Path(args.model).is_dir():
+            if args.sequence:
+                raise InputError("--sequence: give one scene's model file, not a folder of models")
+            return _run_selection(args, queries, options, fmt, show)
+        loc = Localizer(args.model, **options)
+        bar = tqdm(queries, desc="localize", unit="img", disable=not show)
+        results = list(localize_sequence(loc, bar) if args.sequence else
+                       (loc.localize(q.path, name=q.name, query=q) for q in bar))
+        settings, extra = (args.model, args.threshold, loc.precision, loc.refine), {}
+    _check_bad_input(results)
+    n_ok = sum(r.ok for r in results)
+    if args.out:
+        text = json.dumps({**to_json(results, *settings), **extra}, indent=1) + "\n" if fmt == "json" else \
+            "".join(line + "\n" for line in txt_lines(results))
+        write_text_atomic(args.out, text)
+        print(f"localized {n_ok}/{len(results)} images -> {args.out}")
+    elif args.format == "json":
+        print(json.dumps({**to_json(results, *settings), **extra}, indent=1))
+    elif args.format == "txt":
+        print("\n".join(txt_lines(results)))
+    else:
+        print(table(results))
+        print(f"localized {n_ok}/{len(results)} images")
+    if args.sequence:
+        used, fell = sum(r.prior_used for r in results), sum(r.fallback for r in results)
+        print(f"sequence: {used} of {len(results)} frames from the motion prior, {fell} fell back to full "
+              f"relocalization", file=sys.stderr)
+    return 0
+
+
+def _on_server(args, queries, show: bool) -> tuple[list[LocalizationResult], tuple]:
+    """Each image through a running service (sceneloc.client): the results, and the service's settings as
+    (model, threshold_px_at_640, precision, refine). An image the service refuses (400, 413, 422) becomes a
+    failed result with the service's reason, as a bad image does here; other errors end the command."""
+    changed = [k for k, v in _LOCAL_ONLY.items() if getattr(args, k) != v]
+    if changed:
+        raise InputError(f"--server: {', '.join('--' + k.replace('_', '-') for k in changed)} cannot be set here "
+                         f"(the service's own settings hold: see sceneloc serve --help)")
+    if args.intrinsics and len(args.intrinsics.split(",")) > 4:
+        raise InputError("--server: --intrinsics with distortion coefficients cannot be sent; undistort the images "
+                         "first, or give fx,fy,cx,cy")
+    # imported here: httpx is part of the optional serve extra, which no other use of this command needs
+    try:
+        from sceneloc.client import Client, ServiceError
+    except ImportError as e:
+        raise InputError(f"--server needs httpx ({e.name} is missing): pip install -e \".[serve]\"") from None
+    intrinsics = [float(v) for v in args.intrinsics.split(",")] if args.intrinsics else None
+    session = f"cli-{uuid.uuid4().hex[:12]}" if args.sequence else None
+    results, meta = [], {"model": args.model, "threshold_px_at_640": None, "precision": None, "refine": None}
+    with Client(args.server, token=args.token) as client:
+        for q in tqdm(queries, desc="localize", unit="img", disable=not show):
+            try:
+                answer = client.localize(q.path, scene=args.model, session=session, intrinsics=intrinsics,
+                                         focal=args.focal, name=q.name)
+            except ServiceError as e:
+                if e.status not in (400, 413, 422):
+                    raise
+                results.append(LocalizationResult(q.name, "failed", e.message, bad_input=True))
+                continue
+            except InputError as e:  # the file could not be read here
+                results.append(LocalizationResult(q.name, "failed", str(e), bad_input=True))
+                continue
+            meta = {k: answer.get(k) for k in meta}
+            results.append(LocalizationResult.from_dict(answer["results"][0]))
+        if session and any(not r.bad_input for r in results):
+            client.close_session(session, scene=args.model)
+    return results, tuple(meta.values())
+
+
+def _run_selection(args, queries, options: dict, fmt: str, show: bool) -> int:
+    selector = SceneSelector(args.model, top_k=args.top_scenes, **options)
+    selections = [selector.localize(q.path, name=q.name, query=q)
+                  for q in tqdm(queries, desc="localize", unit="img", disable=not show)]
+    results = [s.result for s in selections]
+    scenes = [s.scene for s in selections]
+    _check_bad_input(results)
+    first = next(iter(selector.localizers.values()))
+
+    def as_json() -> str:
+        return json.dumps(selection_json(selections, args.model, selector.scenes, args.threshold, selector.top_k,
+                                         first.precision, first.refine), indent=1) + "\n"
+    n_ok = sum(s.ok for s in selections)
+    if args.out:
+        write_text_atomic(args.out, as_json() if fmt == "json" else "".join(x + "\n" for x in txt_lines(results, scenes)))
+        print(f"localized {n_ok}/{len(results)} images in {len(selector.scenes)} scenes -> {args.out}")
+    elif args.format == "json":
+        print(as_json(), end="")
+    elif args.format == "txt":
+        print("\n".join(txt_lines(results, scenes)))
+    else:
+        print(table(results, scenes))
+        print(f"localized {n_ok}/{len(results)} images in {len(selector.scenes)} scenes")
+    return 0
+
+
+def _check_bad_input(results) -> None:
     bad = [r for r in results if r.bad_input]
     if len(bad) == len(results):
         more = f" (and {len(bad) - 1} more images failed the same way or similarly)" if len(bad) > 1 else ""
         raise InputError(f"{bad[0].reason}{more}")
     for r in bad:
         print(f"sceneloc: warning: {r.reason}", file=sys.stderr)
-    n_ok = sum(r.ok for r in results)
-    if args.out:
-        text = json.dumps(to_json(results, args.model, args.threshold, loc.precision, loc.refine), indent=1) + "\n" if fmt == "json" else \
-            "".join(line + "\n" for line in txt_lines(results))
-        write_text_atomic(args.out, text)
-        print(f"localized {n_ok}/{len(results)} images -> {args.out}")
-    elif args.format == "json":
-        print(json.dumps(to_json(results, args.model, args.threshold, loc.precision, loc.refine), indent=1))
-    elif args.format == "txt":
-        print("\n".join(txt_lines(results)))
-    else:
-        print(table(results))
-        print(f"localized {n_ok}/{len(results)} images")
-    return 0
