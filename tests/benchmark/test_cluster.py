@@ -61,7 +61,9 @@ def test_cores_per_task():
 
 @pytest.mark.slow
 def test_cluster_run_gives_the_serial_run_s_pose_files(cluster, two_rooms, tmp_path):
-    kw = dict(minutes=None, iterations=30, device="cpu", progress=False, parallel=False)
+    # 200 steps: enough for room_a's network to confirm a few keyframe poses (the trust rules turn down all of a
+    # 30-step model's), so the bit-for-bit comparison below has poses to compare
+    kw = dict(minutes=None, iterations=200, device="cpu", progress=False, parallel=False)
     serial = run_benchmark(two_rooms, tmp_path / "serial", **kw)
     # 2 cores a task, as the serial run trained with: the same arithmetic, so the same models and poses
     ray_run = run_benchmark(two_rooms, tmp_path / "ray", cluster="local", cores_per_scene=2, **kw)
@@ -73,7 +75,7 @@ def test_cluster_run_gives_the_serial_run_s_pose_files(cluster, two_rooms, tmp_p
     assert files == sorted(p.name for p in (tmp_path / "ray").glob("poses_*.txt")) and len(files) == 6
     for name in files:
         a, b = _poses(tmp_path / "serial" / name), _poses(tmp_path / "ray" / name)
-        if name in ("poses_room_a_sceneloc.txt", "poses_room_a_sift.txt"):  # (the 30-step network alone may fail all)
+        if name in ("poses_room_a_sceneloc.txt", "poses_room_a_sift.txt"):  # (the 200-step network alone may fail all)
             assert a, f"{name}: nothing localized, nothing compared"
         if name.startswith("poses_room_a_sceneloc"):  # depth-trained with a fixed seed: bit for bit
             assert set(a) == set(b), name
@@ -82,9 +84,10 @@ def test_cluster_run_gives_the_serial_run_s_pose_files(cluster, two_rooms, tmp_p
             continue
         # pycolmap's RANSAC (the sift map's verification, the sift queries, room_b's triangulation that its
         # sceneloc model trains on) draws differently from run to run, serial or not: the same poses within 2 cm
-        # (a 30-step model on 12 depthless views may localize nothing in either run)
+        # (a 200-step model on 12 depthless views may localize nothing in either run)
         both = set(a) & set(b)
-        assert len(both) >= 0.8 * max(len(a), len(b)), (name, len(a), len(b))
+        # (one frame either way: with a few poses, whether a borderline frame is trusted is RANSAC's draw)
+        assert max(len(a), len(b)) - len(both) <= max(1, 0.2 * max(len(a), len(b))), (name, len(a), len(b))
         if both:
             assert np.median([np.linalg.norm(a[k][4:] - b[k][4:]) for k in both]) < 0.02, name
     for scene in ("room_a", "room_b"):  # the model came back to the driver and was written where a serial run puts it

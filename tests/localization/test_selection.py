@@ -26,7 +26,7 @@ def rooms(tmp_path_factory):
     models = root / "models"
     for name, seed in (("alpha", 11), ("beta", 12)):
         synth_scene(root / "data" / name, seed=seed, **ROOM)
-        sceneloc.train(root / "data" / name, models / f"{name}.pt", minutes=None, iterations=120, seed=0, **FAST)
+        sceneloc.train(root / "data" / name, models / f"{name}.pt", minutes=None, iterations=400, seed=0, **FAST)
     synth_scene(root / "unknown", seed=13, **ROOM)
     return root
 
