@@ -68,7 +68,10 @@ def listen_socket(host: str, port: int) -> socket.socket:
     taken, the address is not this machine's), one line instead of uvicorn's exit."""
     try:
         family = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)[0][0]
-        sock = socket.socket(family, socket.SOCK_STREAM)
+        # IPPROTO_TCP, not 0: asyncio sets TCP_NODELAY on accepted connections only where the listening socket says
+        # TCP, and without it every answer waited 40 ms for the client's delayed ACK (Nagle; 44 ms against 2 ms a
+        # request, docs/experiments/2026-12-18_serve-load.md)
+        sock = socket.socket(family, socket.SOCK_STREAM, socket.IPPROTO_TCP)
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         sock.bind((host, port))
     except OSError as e:

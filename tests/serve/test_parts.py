@@ -126,3 +126,18 @@ def test_intrinsics_from_parameters():
     assert np.allclose(LocalizeParams(fov=90).K_for(640, 480), [[320, 0, 320], [0, 320, 240], [0, 0, 1]])
     assert np.allclose(LocalizeParams(focal=500).K_for(640, 480), [[500, 0, 320], [0, 500, 240], [0, 0, 1]])
     assert LocalizeParams().K_for(640, 480) is None
+
+
+def test_the_listening_socket_is_tcp_so_answers_are_not_held_back():
+    # asyncio sets TCP_NODELAY on accepted connections only where the listening socket's protocol says TCP; with
+    # proto 0 every answer waited for the client's delayed ACK (40 ms a request)
+    import socket
+
+    from sceneloc.serve.server import listen_socket
+
+    with listen_socket("127.0.0.1", 0) as sock:
+        sock.listen()
+        with socket.create_connection(sock.getsockname()) as client:
+            conn, _ = sock.accept()
+            with conn:
+                assert conn.proto == socket.IPPROTO_TCP and client.proto in (0, socket.IPPROTO_TCP)

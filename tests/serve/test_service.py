@@ -26,7 +26,7 @@ from sceneloc.localization.uploads import decode_image
 from sceneloc.scenes.sevenscenes import load_scene
 from sceneloc.scenes.synthetic import make_room, make_trajectory, render
 from sceneloc.serve.config import ServeConfig
-from sceneloc.serve.server import build_service
+from sceneloc.serve.server import build_service, listen_socket
 
 TOKEN = "test-token-123"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
@@ -40,9 +40,7 @@ def running(model, **options):
     threads = torch.get_num_threads()
     config = ServeConfig(workers=1, threads=1, **options)
     service = build_service(model, config)
-    sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-    sock.bind(("127.0.0.1", 0))
+    sock = listen_socket("127.0.0.1", 0)  # as `sceneloc serve` binds (TCP_NODELAY on its connections)
     thread = threading.Thread(target=service.run, args=(sock,), daemon=True)
     thread.start()
     deadline = time.monotonic() + 30
