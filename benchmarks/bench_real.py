@@ -11,6 +11,10 @@
 5. The raw test photos, as a user has them (``--raw``): sceneloc through the training map's lens (the model
    file's camera, ``--camera auto``) and as pinhole photos (``--camera none``: EXIF focal, else the training
    camera), and the SIFT baseline on the photos undistorted through the same map camera.
+6. With ``--corners orb sift``: each model's keyframes rebuilt by the same network from corners of each kind
+   named (the training views training used, written beside the model as ``MODEL.<kind>.pt``), and the test
+   images localized with them as in 4 and 5: the corner kind's effect with the network held fixed. ``sift-sfm``
+   takes the SIFT corners' world points from the map's own SfM points instead of triangulating them again.
 
 SfM has no metric scale, so translation errors are given relative to the spread of the training cameras
 (the RMS distance of their centres to their mean); rotation errors are in degrees. Writes the result JSON
@@ -26,19 +30,25 @@ import sys
 import time
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pycolmap
 
 from sceneloc.benchmark.metrics import WRONG_R_DEG, frame_errors
 from sceneloc.benchmark.sift import SiftBaseline
+from sceneloc.files import write_payload
 from sceneloc.geometry import camera_center
 from sceneloc.localization.lens import MapCamera, camera_for_size
 from sceneloc.localization.localizer import Localizer
 from sceneloc.localization.trust import untrusted
 from sceneloc.mapping.build import map_images
-from sceneloc.mapping.map_folder import load_map, map_lenses
+from sceneloc.mapping.map_folder import MapData, load_map, map_lenses
+from sceneloc.network.keyframes import MAX_KEYFRAMES, Keyframes, detect, detector
+from sceneloc.network.model import fuse_conv_bn
+from sceneloc.network.model_file import load_model, read_model_payload
 from sceneloc.scenes.sevenscenes import read_color
 from sceneloc.training.config import minutes_value
+from sceneloc.training.keyframes import build_keyframes
 from sceneloc.training.trainer import train
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # benchmarks/, for common.py, however the script is started
@@ -46,6 +56,8 @@ import common  # noqa: E402
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
 WRONG_T_REL = 0.05  # of the camera spread: Lund's three wrong poses of 2026-12-18 were 11-18% off
+RIGHT_T_REL = 0.01  # of the camera spread: a pose this close counts as right
+SFM_PX = 1.0  # a SIFT corner takes the SfM point of a map observation this close (px), for --corners sift-sfm
 
 
 def _num(x: float) -> float | None:
@@ -81,6 +93,46 @@ def trusted_poses(results, keyframes_tried: bool) -> list[np.ndarray | None]:
                                                         keyframes_tried) else None for x in results]
 
 
+def sfm_lifted(kf: Keyframes, m: MapData) -> Keyframes:
+    """``kf`` (SIFT keyframes of map ``m``'s images) with each keyframe's corners and world points replaced by its
+    SIFT corners that lie within ``SFM_PX`` of one of the image's SfM observations, and that observation's point:
+    the map's bundle-adjusted points, with descriptors of the extractor queries use."""
+    by_name = {im.name: im for im in m.images}
+    rows = m.point_index()
+    det = detector("sift")
+    descriptors, xyz = [], []
+    for name in kf.names:
+        im = by_name[name]
+        uv, des = detect(cv2.cvtColor(read_color(im.path), cv2.COLOR_RGB2GRAY), det)
+        d2 = ((uv[:, None, :] - im.keypoints_xy[None, :, :]) ** 2).sum(-1)
+        near = d2.argmin(1) if d2.size else np.zeros(len(uv), np.int64)
+        ok = d2[np.arange(len(uv)), near] <= SFM_PX ** 2 if d2.size else np.zeros(len(uv), bool)
+        descriptors.append(des[ok])
+        xyz.append(m.xyz[[rows[int(p)] for p in im.point_ids[near[ok]]]].reshape(-1, 3))
+    offsets = np.cumsum([0] + [len(d) for d in descriptors]).astype(np.int64)
+    return Keyframes(list(kf.names), kf.world_from_cam, offsets, np.concatenate(descriptors),
+                     np.concatenate(xyz).astype(np.float32), kf.gem, "sfm", kf.orb_levels, "sift")
+
+
+def with_corners(model: Path, map_dir: Path, kind: str, exclude: set[str]) -> tuple[Path, float, int]:
+    """``model`` with its keyframes rebuilt from ``kind`` corners by its own network, written to
+    ``MODEL.<kind>.pt``: (that path, seconds to build them, keyframe points)."""
+    loaded = load_model(model)
+    t0 = time.perf_counter()
+    kf = build_keyframes(map_dir, fuse_conv_bn(loaded.net.encoder).eval(), loaded.K, MAX_KEYFRAMES, progress=False,
+                         use_depth=False, exclude=exclude, corner_kind=kind.split("-")[0])
+    if kind == "sift-sfm":
+        kf = sfm_lifted(kf, load_map(map_dir))
+    secs = time.perf_counter() - t0
+    payload = read_model_payload(model)
+    payload["keyframes"] = kf.to_payload()
+    payload["meta"]["keyframes"] = {"count": len(kf), "points": int(kf.offsets[-1]), "seconds": round(secs, 1),
+                                    "lift": kf.lift, "corner_kind": kf.corner_kind}
+    out = model.with_suffix(f".{kind}.pt")
+    write_payload(out, payload)
+    return out, secs, int(kf.offsets[-1])
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("images", help="folder of photos of one place")
@@ -91,6 +143,8 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--out", default="runs/bench_real")
     ap.add_argument("--raw", action="store_true", help="also localize the raw test photos (step 5)")
+    ap.add_argument("--corners", nargs="*", default=[], choices=["orb", "sift", "sift-sfm"],
+                    help="also localize with each model's keyframes rebuilt from these corners (step 6)")
     common.add_results_argument(ap)
     args = ap.parse_args()
     out = Path(args.out)
@@ -123,15 +177,19 @@ def main() -> None:
         t_m, r_deg = frame_errors([x.cam_from_world for x in results], [ref[n] for n, _ in queries])
         return t_m / spread, r_deg
 
-    def score(poses: list[np.ndarray | None], results=None) -> dict:
+    def score(poses: list[np.ndarray | None], results=None, query_ms: list[float] | None = None) -> dict:
         t_m, r_deg = frame_errors(poses, [ref[n] for n, _ in queries])  # SfM units, not metres
         t_rel = t_m / spread
+        query_ms = [x.time_ms for x in results] if results is not None else query_ms
         out = {"localized": int(sum(p is not None for p in poses)), "test": len(queries),
+               "right": int(np.sum(t_rel <= RIGHT_T_REL)),
+               "query_ms_median": round(float(np.median(query_ms)), 1) if query_ms else None,
                "t_rel_per_image": t_rel.round(4).tolist(), "r_deg_per_image": r_deg.round(3).tolist(),
                "median_t_rel": float(np.median(t_rel)), "median_r_deg": float(np.median(r_deg)),
                # a confident wrong pose, in SfM units: more than 5% of the camera spread or 10 degrees off
                "wrong_ok": int(np.sum(np.isfinite(t_rel) & ((t_rel > WRONG_T_REL) | (r_deg > WRONG_R_DEG))))}
         if results is not None:  # what a trust rule can look at, per image
+            out["keyframes_ms_median"] = round(float(np.median([x.time_ms_keyframes for x in results])), 1)
             out["evidence_per_image"] = [{"status": x.status, "t_rel": _num(x_t), "r_deg": _num(x_r), "inliers": x.inliers, "points": x.points,
                                           "refinement": x.refinement, "keyframe_mode": x.keyframe_mode,
                                           "keyframe_inliers": x.keyframe_inliers, "reason": x.reason,
@@ -163,32 +221,48 @@ def main() -> None:
                 rows[key] = {**build, "intrinsics": sorted({x.intrinsics_source for x in results}),
                              **score(trusted_poses(results, loc.refine == "keyframes"), results)}
                 print(key, {k: v for k, v in rows[key].items() if k != "evidence_per_image"}, flush=True)
+        for kind in args.corners:  # the same network, keyframes of another corner kind
+            other, secs, points = with_corners(model, out / "map_train", kind, set(build["excluded"]) | set(build["held_out"]))
+            kf_build = {"keyframes_s": round(secs, 1), "keyframe_points": points}
+            loc = Localizer(other, device="cpu", trust=False)
+            results = [loc.localize(im.path, K=im.K) for _, im in queries]
+            rows[f"{name}, {kind} keyframes"] = {**build, **kf_build, **score(trusted_poses(results, True), results)}
+            if args.raw:
+                loc = Localizer(other, device="cpu", lens="auto", trust=False)
+                results = [loc.localize(Path(args.images, n)) for n, _ in queries]
+                rows[f"{name}, {kind} keyframes, raw photos, through the map's lens"] = {
+                    **build, **kf_build, **score(trusted_poses(results, True), results)}
+            for key in [k for k in rows if k.startswith(f"{name}, {kind} keyframes")]:
+                print(key, {k: v for k, v in rows[key].items() if k != "evidence_per_image"}, flush=True)
     sift = SiftBaseline(out / "map_train")
-    poses = []
+    poses, times = [], []
     for _, im in queries:
         res = sift.localize(read_color(im.path), im.K)
         poses.append(res.cam_from_world if res.status == "ok" else None)
-    rows["sift"] = score(poses)
+        times.append(res.time_ms)
+    rows["sift"] = score(poses, query_ms=times)
     print("sift", rows["sift"], flush=True)
     if args.raw:  # the raw photos through the training map's camera, as sceneloc's --camera auto sees them
         lenses = [MapCamera.from_meta(d) for d in map_lenses(part)]
-        poses = []
+        poses, times = [], []
         for n, _ in queries:
+            t = time.perf_counter()
             rgb = read_color(Path(args.images, n))
             cam = camera_for_size(lenses, rgb.shape[1], rgb.shape[0])
             res = sift.localize(cam.undistort(rgb), cam.K) if cam is not None else None
             poses.append(res.cam_from_world if res is not None and res.status == "ok" else None)
-        rows["sift, raw photos, through the map's lens"] = score(poses)
+            times.append(1000 * (time.perf_counter() - t))  # reading and undistorting too, as sceneloc's time_ms
+        rows["sift, raw photos, through the map's lens"] = score(poses, query_ms=times)
         print("sift raw", rows["sift, raw photos, through the map's lens"], flush=True)
     path = common.write_results(common.results_path("bench_real", args.results), {
         "images": args.images, "train": train_names, "test": [n for n, _ in queries], "minutes": args.minutes,
         "map_s": round(map_s, 1),
         "threads": args.threads, "camera_spread": spread, "alignment_rms_rel": alignment_rms / spread, "rows": rows})
-    lines = ["| method | localized | median t (% of camera spread) | median r (deg) | wrong ok | build s |",
-             "|---|---|---|---|---|---|"]
+    lines = ["| method | localized | right (1%) | median t (% of camera spread) | median r (deg) | wrong ok | "
+             "query ms | build s |", "|---|---|---|---|---|---|---|---|"]
     for k, v in rows.items():
-        lines.append(f"| {k} | {v['localized']}/{v['test']} | {100 * v['median_t_rel']:.2f} | {v['median_r_deg']:.2f} "
-                     f"| {v['wrong_ok']} | {v.get('build_s', '')} |")
+        lines.append(f"| {k} | {v['localized']}/{v['test']} | {v['right']} | {100 * v['median_t_rel']:.2f} "
+                     f"| {v['median_r_deg']:.2f} | {v['wrong_ok']} | {v['query_ms_median']} | {v.get('build_s', '')} |")
     (out / "bench_real.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
     print(f"result: {path}")

@@ -88,7 +88,7 @@ def run_sceneloc(scene: Scene, train_source: Path, model_path: Path, reuse: bool
     run.notes.append(f"queries with the encoder in {localizer.precision}")
     if localizer.refine == "keyframes":
         how = "lifted with depth maps" if localizer.model.keyframes.lift == "depth" else "triangulated from the training poses"
-        run.notes.append(f"poses refined with ORB matches against the model's keyframes ({how})")
+        run.notes.append(f"poses refined with corner matches against the model's keyframes ({how})")
     else:
         run.notes.append("poses from the network alone (no keyframe refinement)")
 

@@ -65,8 +65,8 @@ def add_parser(sub) -> None:
                    help="the encoder's arithmetic: auto = int8 on a CPU when the model has its calibration "
                         "(faster, within about a frame in 300 of fp32's accuracy), else fp32")
     p.add_argument("--refine", choices=REFINEMENTS, default="auto",
-                   help="auto = refine each pose with ORB matches against the model's keyframes where it has them "
-                        "(more precise, and finds poses the network missed), none = the network's pose only")
+                   help="auto = refine each pose with corner matches (ORB; SIFT in photo collections) against the "
+                        "model's keyframes where it has them (more precise, and finds poses the network missed), none = the network's pose only")
     p.add_argument("--sequence", action="store_true",
                    help="the images are consecutive frames of one camera, in the order given: each is localized "
                         "with a motion prior from the poses before it (falling back to full relocalization where "

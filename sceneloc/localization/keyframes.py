@@ -1,16 +1,16 @@
-"""Keyframe refinement: from the network's pose to a precise one, with ORB features of training views.
+"""Keyframe refinement: from the network's pose to a precise one, with corner features of training views.
 
 The regressor predicts one point per 8x8-pixel cell, about a centimetre off, and that caps a query's pose at
 a centimetre or two. A training view with a depth map pins points far more precisely. So training keeps
-up to ``MAX_KEYFRAMES`` evenly spaced training views as keyframes: their ORB features (OpenCV), lifted to
+up to ``MAX_KEYFRAMES`` evenly spaced training views as keyframes: their corners (OpenCV's ORB, or SIFT in
+photo collections: ``Keyframes.corner_kind``), lifted to
 world points with the view's depth (or, without depth, triangulated from the training poses:
 :mod:`sceneloc.training.keyframes`), and a global descriptor (GeM of the final encoder's features). A query
-matches its own ORB features to the keyframes nearest its network pose (or, when the network found no pose,
+matches its own corners of the same kind to the keyframes nearest its network pose (or, when the network found no pose,
 to those most like it by descriptor) and solves PnP again on those matches (:func:`refine_pose`).
 """
 from __future__ import annotations
 
-import cv2
 import numpy as np
 
 from sceneloc.geometry import project
@@ -20,7 +20,7 @@ from sceneloc.network.keyframes import RATIO, Keyframes, detect
 PRIOR_KEYFRAMES = 3  # keyframes matched when the network gave a pose
 RETRIEVAL_KEYFRAMES = 3  # keyframes matched when it did not
 GATE_PX = 40.0  # at 640 px width: a match must reproject this close under the network's pose
-THRESHOLD_PX = 3.0  # RANSAC threshold at 640 px width (ORB corners are within a pixel or two)
+THRESHOLD_PX = 3.0  # RANSAC threshold at 640 px width (ORB and SIFT corners are within a pixel or two)
 MIN_INLIERS = 30
 # without the network's pose nothing gates the matches, so a share of them must agree too: wrong poses stayed
 # well under a quarter, right ones above a third (docs/method.md, "Figures behind the code")
@@ -38,13 +38,13 @@ def confident(r: PnPResult) -> bool:
 
 def _matches(kf: Keyframes, ids, uv_n2: np.ndarray, des: np.ndarray, K: np.ndarray | None = None,
              cam_from_world: np.ndarray | None = None, gate_px: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
-    """Ratio-tested ORB matches of the query's corners with keyframes ``ids``: (query uv (n, 2), world xyz (n, 3)).
+    """Ratio-tested matches of the query's corners with keyframes ``ids``: (query uv (n, 2), world xyz (n, 3)).
 
     With a prior ``cam_from_world`` only pairs whose keyframe point projects within ``gate_px`` of the query
     corner are compared (OpenCV skips masked pairs), so the ratio test weighs only the candidates near the
     prior, and matching costs less.
     """
-    matcher = cv2.BFMatcher(cv2.NORM_HAMMING)
+    matcher = kf.matcher()
     q32 = uv_n2.astype(np.float32)
     q, p = [], []
     for i in ids:
@@ -84,20 +84,20 @@ def _solve(uv, xyz, K, width, iterations, min_inliers):
 def refine_pose(kf: Keyframes, gray_hw: np.ndarray, K: np.ndarray, prior_cam_from_world: np.ndarray | None = None,
                 gem_c: np.ndarray | None = None, detector=None, min_inliers: int = MIN_INLIERS,
                 corners: tuple[np.ndarray, np.ndarray] | None = None) -> PnPResult:
-    """A query's cam_from_world from ORB matches with keyframes, or ``ok=False`` with the reason.
+    """A query's cam_from_world from corner matches with keyframes, or ``ok=False`` with the reason.
 
     With ``prior_cam_from_world`` (the network's pose) the keyframes nearest it are matched and only matches
     that reproject within ``GATE_PX`` under it count; failing that, or without a prior, the keyframes most
     similar by the global descriptor ``gem_c`` are matched with no gate. A pose near the prior that fewer than
     ``PRIOR_CONFIDENT_SHARE`` of its matches agree with stands only if retrieval finds none with more inliers,
     and one with fewer than ``RETRIEVAL_MIN_SHARE`` never.
-    ``gray_hw`` is the query at the size ``K`` describes; ``corners`` its :func:`detect` output where that is
-    already at hand.
+    ``gray_hw`` is the query at the size ``K`` describes; ``corners`` its :func:`detect` output (with the
+    keyframes' ``Keyframes.detector``) where that is already at hand; ``detector`` defaults to that one.
     """
     w = gray_hw.shape[1]
-    uv, des = detect(gray_hw, detector) if corners is None else corners
+    uv, des = detect(gray_hw, detector or kf.detector()) if corners is None else corners
     if len(uv) < min_inliers:
-        return PnPResult.failed(f"keyframes: only {len(uv)} ORB corners in the query")
+        return PnPResult.failed(f"keyframes: only {len(uv)} {kf.corner_kind.upper()} corners in the query")
     tried: set[int] = set()
     reason = "keyframes: no prior pose and no descriptor"
     weak = None  # a pose near the prior that too few of its matches agree with

@@ -2,7 +2,8 @@
 
 Per image: read it and find its intrinsics (:func:`sceneloc.localization.queries.prepare_query`), predict
 scene coordinates (network), RANSAC PnP + refinement (:mod:`sceneloc.localization.pnp`), then, where the model
-has keyframes, ORB matches with those near that pose or like the image (:mod:`sceneloc.localization.keyframes`).
+has keyframes, corner matches (ORB, or SIFT in photo collections) with those near that pose or like the image
+(:mod:`sceneloc.localization.keyframes`).
 Output files: :mod:`sceneloc.localization.output`.
 """
 from __future__ import annotations
@@ -43,7 +44,7 @@ from sceneloc.localization.pnp import (
 from sceneloc.localization.queries import CameraOption, DecodedImage, Query, prepare_query
 from sceneloc.localization.trust import untrusted
 from sceneloc.network import int8
-from sceneloc.network.keyframes import detect, orb
+from sceneloc.network.keyframes import detect
 from sceneloc.network.model_file import load_model
 from sceneloc.network.predict import predict_query
 from sceneloc.runtime import one_blas_thread, pick_device
@@ -94,7 +95,7 @@ class LocalizationResult:
     time_ms: float = 0.0  # everything for this image, reading the file included
     time_ms_network: float = 0.0  # resize + network
     time_ms_ransac: float = 0.0  # RANSAC + refinement
-    refinement: str = ""  # "keyframes" when the pose comes from ORB matches with keyframes, else "" (network only)
+    refinement: str = ""  # "keyframes" when the pose comes from corner matches with keyframes, else "" (network only)
     keyframe_inliers: int = 0
     keyframe_mode: str = ""  # "prior" (keyframes near the network's pose) or "retrieval" (most similar ones)
     time_ms_keyframes: float = 0.0
@@ -181,7 +182,7 @@ class Localizer:
     ``threshold_px`` is the RANSAC inlier threshold at 640-pixel image width (scaled to each image).
     ``precision`` "auto" runs the encoder in int8 on a CPU when the model file has its calibration
     (:mod:`sceneloc.network.int8`), else in fp32; "int8" requires it; "fp32" never uses it. The chosen one is
-    ``self.precision``. ``refine`` "auto" refines each pose with ORB matches against the model's keyframes
+    ``self.precision``. ``refine`` "auto" refines each pose with corner matches against the model's keyframes
     (:mod:`sceneloc.localization.keyframes`) where it has them; "keyframes" requires them; "none" keeps the network's pose.
     The chosen one is ``self.refine``. ``lens`` "auto" undistorts a photo from the map's camera (the model
     file's ``cameras``: same image size, no intrinsics from the caller or the command line) as the training
@@ -204,7 +205,7 @@ class Localizer:
             raise InputError(f"camera {lens!r}: must be one of {', '.join(LENS_MODES)}")
         self.lens = lens
         self.map_cameras = map_cameras(self.model.meta)
-        self._local = threading.local()  # an ORB detector per thread: a service runs queries in several
+        self._local = threading.local()  # a keyframe corner detector per thread: a service runs queries in several
         self.threshold_px = float(threshold_px)
         self.iterations = iterations or pnp.DEFAULT_ITERATIONS
         self.min_inliers = pnp.DEFAULT_MIN_INLIERS if min_inliers is None else min_inliers
@@ -241,12 +242,13 @@ class Localizer:
         res.lens = q.lens
         return res
 
-    def _orb_detector(self):
-        orb_ = getattr(self._local, "orb", None)
-        if orb_ is None:
-            # the keyframes' scales and corner count: fewer corners were faster but less precise (docs/method.md, "Figures behind the code")
-            orb_ = self._local.orb = orb(levels=self.model.keyframes.orb_levels)
-        return orb_
+    def _keyframe_detector(self):
+        det = getattr(self._local, "detector", None)
+        if det is None:
+            # the keyframes' corner kind, scales and corner count: fewer corners were faster but less precise
+            # (docs/method.md, "Figures behind the code"); one per thread, since OpenCV's detectors keep state
+            det = self._local.detector = self.model.keyframes.detector()
+        return det
 
     def _near_prior(self, cam_from_world: np.ndarray, prior_cam_from_world: np.ndarray) -> bool:
         dt, dr = pose_error(cam_from_world, prior_cam_from_world)
@@ -262,7 +264,7 @@ class Localizer:
         if prior is not None and use_kf:
             t = time.perf_counter()
             gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
-            corners = detect(gray, self._orb_detector())
+            corners = detect(gray, self._keyframe_detector())
             # no descriptor: where the keyframes near the prior fail, full relocalization does the retrieval
             kr = refine_pose(self.model.keyframes, gray, K, prior, None, corners=corners)
             t_tracking = 1000 * (time.perf_counter() - t)
@@ -326,7 +328,7 @@ class Localizer:
     def _refine_with_keyframes(self, res: LocalizationResult, rgb: np.ndarray, gem_c: np.ndarray,
                                polish_network_pose: Callable[[], np.ndarray], gray: np.ndarray | None = None,
                                corners: tuple[np.ndarray, np.ndarray] | None = None) -> bool:
-        """Replace the network's pose by one from ORB matches with keyframes, or find one where it failed;
+        """Replace the network's pose by one from corner matches with keyframes, or find one where it failed;
         False where the keyframes gave no pose.
 
         The first try takes the network's RANSAC pose as it is. Where that gives no confident pose, the network's
@@ -338,7 +340,7 @@ class Localizer:
         t = time.perf_counter()
         if corners is None:
             gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
-            corners = detect(gray, self._orb_detector())
+            corners = detect(gray, self._keyframe_detector())
         kr = refine_pose(self.model.keyframes, gray, res.K, res.cam_from_world if res.ok else None, gem_c,
                          corners=corners)
         t_polish = res.time_ms_ransac

@@ -39,7 +39,7 @@ FLAG_NAMES = {
 
 @dataclass
 class PnPResult:
-    """A pose from 2D-3D correspondences: the network's cells (:func:`solve_pose`) or ORB matches with keyframes
+    """A pose from 2D-3D correspondences: the network's cells (:func:`solve_pose`) or corner matches with keyframes
     (:func:`sceneloc.localization.keyframes.refine_pose`, which fills ``keyframes`` and ``mode``).
     ``cam_from_world`` is None unless ``ok``. The stage's own result is
     :class:`sceneloc.localization.localizer.LocalizationResult`."""

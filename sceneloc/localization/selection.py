@@ -6,7 +6,7 @@ place of many scenes. Per image: rank the scenes by the global descriptor each m
 keyframes'), then localize the image in the ``top_k`` best-ranked scenes and keep the scene whose pose is
 verified (status ok) with the most inliers. None verified: "no scene". The descriptors only order the work;
 the verified pose decides, so two rooms of one layout told apart only by their textures are still told
-apart where their keyframes' ORB matches are (benchmarks/bench_selection.py measures both).
+apart where their keyframes' corner matches are (benchmarks/bench_selection.py measures both).
 """
 from __future__ import annotations
 

@@ -1,6 +1,6 @@
 """When a pose is ``ok``: independent evidence must agree with it.
 
-A pose from the keyframes (ORB matches with stored training views) is ok only where the network's own cells
+A pose from the keyframes (corner matches with stored training views) is ok only where the network's own cells
 agree with it: at least :data:`MIN_NETWORK_AGREEMENT` of them within the inlier threshold under that pose. A
 pose from the network alone is ok only where a large enough share of its cells are inliers; where keyframes
 were there and could not confirm it, that share must be larger (:data:`MIN_SHARE_UNCONFIRMED`): on Lund, the

@@ -1,8 +1,9 @@
 """Keyframes: training views kept in the model file for precise queries (docs/formats/model_file.md).
 
-Their ORB corners (OpenCV) with world points (lifted with depth maps, or triangulated from the training poses:
-:mod:`sceneloc.training.keyframes`) and a global descriptor (GeM of the final encoder's features). Training
-builds them; queries match against them (:mod:`sceneloc.localization.keyframes`).
+Their corners (OpenCV: ORB in video, SIFT in photo collections) with world points (lifted with depth maps, or
+triangulated from the training poses: :mod:`sceneloc.training.keyframes`) and a global descriptor (GeM of the
+final encoder's features). Training builds them; queries detect corners of the same kind and match them against
+them (:mod:`sceneloc.localization.keyframes`).
 """
 from __future__ import annotations
 
@@ -24,23 +25,31 @@ ORB_LEVELS = 1
 # surfaces at other scales; on Lund one scale matched no held-out photo, 8 scales (ORB's default) some
 # (docs/experiments/2026-12-18_guided-matching-75-keyframes.md)
 ORB_LEVELS_PHOTOS = 8
-RATIO = 0.8  # Lowe's ratio test on Hamming distances
+# photo collections get SIFT corners instead (training.keyframes picks them): with 8 ORB scales the keyframes still
+# confirmed only 3-4 of Lund's 8 held-out photos (docs/experiments/2026-12-18_sift-keyframes.md); video keeps
+# ORB, several times faster to detect, at the one scale measured best there (ORB_LEVELS)
+SIFT_FEATURES = 1000  # per keyframe and per query, as for ORB
+CORNER_KINDS = ("orb", "sift")  # the corner kinds keyframes (and so their queries) may use
+DESCRIPTOR_BYTES = {"orb": 32, "sift": 128}  # uint8 per corner
+RATIO = 0.8  # Lowe's ratio test, on Hamming (ORB) or L2 (SIFT) distances
 DEPTH_EDGE = 0.05  # a corner whose 5x5 neighbourhood spans more depth than this share of its own is on an edge
 GEM_P = 3.0
 
 
 @dataclass
 class Keyframes:
-    """Keyframes of one scene: poses, ORB descriptors and their world points (CSR by keyframe), descriptors."""
+    """Keyframes of one scene: poses, corner descriptors and their world points (CSR by keyframe), global
+    descriptors."""
 
     names: list[str]
     world_from_cam: np.ndarray  # (N, 4, 4)
     offsets: np.ndarray  # (N + 1,) keyframe i's features are rows offsets[i]:offsets[i + 1]
-    descriptors: np.ndarray  # (M, 32) uint8 ORB
+    descriptors: np.ndarray  # (M, DESCRIPTOR_BYTES[corner_kind]) uint8: ORB's bits, or SIFT's histogram
     xyz: np.ndarray  # (M, 3) float32 world points, metres
     gem: np.ndarray  # (N, C) float32, unit length
     lift: str = "depth"  # where the points came from: "depth" maps or "triangulation" from the training poses
     orb_levels: int = ORB_LEVELS  # the scales ORB looked at, in keyframes and so in queries
+    corner_kind: str = "orb"  # "orb" or "sift": queries detect the same (files before it: ORB)
 
     def __len__(self) -> int:
         return len(self.names)
@@ -62,18 +71,27 @@ class Keyframes:
                 "offsets": torch.from_numpy(self.offsets.astype(np.int64)),
                 "descriptors": torch.from_numpy(np.ascontiguousarray(self.descriptors, np.uint8)),
                 "xyz": torch.from_numpy(self.xyz.astype(np.float32)), "gem": torch.from_numpy(self.gem.astype(np.float16)),
-                "lift": self.lift, "orb_levels": int(self.orb_levels)}
+                "lift": self.lift, "orb_levels": int(self.orb_levels), "corner_kind": self.corner_kind}
 
     @classmethod
     def from_payload(cls, d: dict) -> "Keyframes":
         kf = cls(list(d["names"]), d["world_from_cam"].numpy(), d["offsets"].numpy(), d["descriptors"].numpy(),
                  d["xyz"].numpy(), d["gem"].float().numpy(), str(d.get("lift", "depth")),
-                 int(d.get("orb_levels", ORB_LEVELS)))
-        n = len(kf.names)
+                 int(d.get("orb_levels", ORB_LEVELS)), str(d.get("corner_kind", "orb")))
+        if kf.corner_kind not in CORNER_KINDS:
+            raise ValueError(f"keyframes of unknown corner kind {kf.corner_kind!r} (known: {', '.join(CORNER_KINDS)})")
+        n, m = len(kf.names), int(kf.offsets[-1])
         if not (kf.world_from_cam.shape == (n, 4, 4) and kf.offsets.shape == (n + 1,) and kf.gem.shape[0] == n
-                and kf.descriptors.shape == (int(kf.offsets[-1]), 32) and kf.xyz.shape == (int(kf.offsets[-1]), 3)):
+                and kf.descriptors.shape == (m, DESCRIPTOR_BYTES[kf.corner_kind]) and kf.xyz.shape == (m, 3)):
             raise ValueError("keyframe arrays do not fit together")
         return kf
+
+    def detector(self):
+        """A detector of the keyframes' corner kind and scales, for queries matched with them."""
+        return detector(self.corner_kind, self.orb_levels)
+
+    def matcher(self) -> cv2.BFMatcher:
+        return matcher(self.corner_kind)
 
 
 def view_distance(world_from_cam_n44: np.ndarray, world_from_cam_44: np.ndarray) -> np.ndarray:
@@ -87,11 +105,34 @@ def orb(features: int = ORB_FEATURES, levels: int = ORB_LEVELS):
     return cv2.ORB_create(nfeatures=features, fastThreshold=ORB_FAST_THRESHOLD, nlevels=levels)
 
 
+def sift(features: int = SIFT_FEATURES):
+    """OpenCV's SIFT with Lowe's defaults and uint8 descriptors: OpenCV scales the normalised histogram by 512
+    and rounds it to integers of at most 255 either way, so uint8 stores them exactly in a quarter of float32's
+    bytes."""
+    # by keyword: positionally, OpenCV's first overload would take CV_8U (0) for enable_precise_upscale
+    return cv2.SIFT_create(nfeatures=features, nOctaveLayers=3, contrastThreshold=0.04, edgeThreshold=10.0, sigma=1.6,
+                           descriptorType=cv2.CV_8U)
+
+
+def detector(corner_kind: str = "orb", levels: int = ORB_LEVELS):
+    """The corner detector of one kind (``CORNER_KINDS``): ORB with ``levels`` scales, or SIFT."""
+    if corner_kind not in CORNER_KINDS:
+        raise ValueError(f"unknown corner kind {corner_kind!r} (known: {', '.join(CORNER_KINDS)})")
+    return sift() if corner_kind == "sift" else orb(levels=levels)
+
+
+def matcher(corner_kind: str = "orb") -> cv2.BFMatcher:
+    """Exact nearest neighbours with the kind's distance: Hamming for ORB's bits, L2 for SIFT's histograms
+    (OpenCV computes it on the uint8 rows directly)."""
+    return cv2.BFMatcher(cv2.NORM_L2 if corner_kind == "sift" else cv2.NORM_HAMMING)
+
+
 def detect(gray_hw: np.ndarray, detector=None) -> tuple[np.ndarray, np.ndarray]:
-    """ORB corners as (uv_n2 in COLMAP's pixel convention, descriptors (n, 32) uint8)."""
-    kp, des = (detector or orb()).detectAndCompute(gray_hw, None)
+    """Corners of ``detector`` (default: ORB) as (uv_n2 in COLMAP's pixel convention, uint8 descriptors (n, B))."""
+    det = detector or orb()
+    kp, des = det.detectAndCompute(gray_hw, None)
     if des is None or not kp:
-        return np.zeros((0, 2)), np.zeros((0, 32), np.uint8)
+        return np.zeros((0, 2)), np.zeros((0, det.descriptorSize()), np.uint8)
     return np.array([k.pt for k in kp], np.float64) + 0.5, des  # OpenCV puts the first pixel's centre at 0
 
 

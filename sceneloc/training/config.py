@@ -73,8 +73,9 @@ class TrainConfig:
                                        "(default: 2 on CUDA or a CPU with native bf16, else 1)", int)
     # without fast bf16 a full buffer costs ~100 s on one CPU thread, more than a short warm-up's budget
     buffer_max_share: float = option(0.5, "at most this share of a head phase's time goes to building its buffer")
-    keyframes: int = option(MAX_KEYFRAMES, "training views kept as keyframes for precise queries (ORB features "
-                            "lifted with the depth maps, or triangulated from the training poses); 0: none")
+    keyframes: int = option(MAX_KEYFRAMES, "training views kept as keyframes for precise queries (ORB corners, "
+                            "SIFT in photo collections, lifted with the depth maps or triangulated from the training "
+                            "poses); 0: none")
     tilt_deg: float = option(0.0, "perspective augmentation in degrees (end to end and the buffer's augmented "
                              "passes)")
     checkpoint_minutes: float = option(2.0, "minutes between checkpoints (MODEL.ckpt, for --resume)")

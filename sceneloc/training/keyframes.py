@@ -1,5 +1,7 @@
-"""Building keyframes at training: which views, and the world points of their ORB corners.
+"""Building keyframes at training: which views, and the world points of their corners.
 
+The corners are ORB's in video (7-Scenes-format scenes, and map folders triangulated from a scene's poses) and
+SIFT's in photo collections (map folders of SfM), whose views are metres apart and see surfaces at other scales.
 Where training uses depth maps, a corner's point is read from its view's depth (:func:`sceneloc.keyframes.lift`).
 Without depth (``sceneloc map`` folders, or ``--supervision none|sfm``) it is triangulated from the training
 poses: each keyframe's corners are matched with those of its nearest keyframes, kept where they fit the
@@ -20,15 +22,17 @@ from tqdm import tqdm
 from sceneloc.geometry import invert_rigid, to_rigid3d
 from sceneloc.mapping.map_folder import load_map
 from sceneloc.network.keyframes import (
+    DESCRIPTOR_BYTES,
     MAX_KEYFRAMES,
     ORB_LEVELS,
     ORB_LEVELS_PHOTOS,
     RATIO,
     Keyframes,
     detect,
+    detector,
     gem,
     lift,
-    orb,
+    matcher,
     view_distance,
 )
 from sceneloc.network.model import to_network_input
@@ -79,14 +83,16 @@ def training_views(root: str | Path, use_depth: bool) -> tuple[list[View], bool]
 
 @torch.no_grad()
 def build_keyframes(root, encoder: torch.nn.Module, net_K: np.ndarray, max_keyframes: int = MAX_KEYFRAMES,
-                    progress: bool = True, use_depth: bool = True, exclude: set[str] = frozenset()) -> Keyframes | None:
+                    progress: bool = True, use_depth: bool = True, exclude: set[str] = frozenset(),
+                    corner_kind: str | None = None) -> Keyframes | None:
     """Keyframes from up to ``max_keyframes`` evenly spaced training views of ``root``, or None where there are
     no views (or fewer than two to triangulate from, or no corner with a point).
 
     ``encoder`` (BatchNorm folded, eval mode) gives the global descriptors at the network's scale ``net_K``,
     as :func:`sceneloc.model.predict_query` does for a query. Points come from the depth maps where
-    ``use_depth`` and the views have them, else by :func:`triangulate`; ``Keyframes.lift`` says which. ORB
-    looks at one scale in video (7-Scenes-format scenes), at ``ORB_LEVELS_PHOTOS`` in photo collections.
+    ``use_depth`` and the views have them, else by :func:`triangulate`; ``Keyframes.lift`` says which. The
+    corners are of ``corner_kind`` ("orb" or "sift"); None picks by the views: SIFT in photo collections, ORB (one
+    scale) in video. ORB in a photo collection looks at ``ORB_LEVELS_PHOTOS`` scales.
     """
     found = training_views(root, use_depth) if max_keyframes > 0 else None
     if not found or not found[0]:
@@ -103,7 +109,8 @@ def build_keyframes(root, encoder: torch.nn.Module, net_K: np.ndarray, max_keyfr
     idx = np.unique(np.linspace(0, len(views) - 1, min(max_keyframes, len(views))).round().astype(int))
     device = next(encoder.parameters()).device
     levels = ORB_LEVELS_PHOTOS if photos else ORB_LEVELS
-    det = orb(levels=levels)
+    corner_kind = corner_kind or ("sift" if photos else "orb")
+    det = detector(corner_kind, levels)
     picked, corners, detected, gems = [views[i] for i in idx], [], [], []
     for v in tqdm(picked, desc="train: keyframes", unit="view", disable=not progress):
         rgb = v.load_rgb()
@@ -116,20 +123,20 @@ def build_keyframes(root, encoder: torch.nn.Module, net_K: np.ndarray, max_keyfr
         x = to_network_input(resize_for_network(rgb, v.K, net_K)).to(device)
         gems.append(gem(encoder(x.contiguous(memory_format=torch.channels_last))))
     if not depth:
-        corners = triangulate(picked, detected)
+        corners = triangulate(picked, detected, corner_kind)
     offsets = np.cumsum([0] + [len(d) for d, _ in corners]).astype(np.int64)
     if offsets[-1] == 0:
         return None
     return Keyframes([v.name for v in picked], np.array([v.world_from_cam for v in picked]), offsets,
-                     np.concatenate([d for d, _ in corners]).reshape(-1, 32),
+                     np.concatenate([d for d, _ in corners]).reshape(-1, DESCRIPTOR_BYTES[corner_kind]),
                      np.concatenate([p for _, p in corners]).reshape(-1, 3).astype(np.float32),
-                     np.array(gems, np.float32), "depth" if depth else "triangulation", levels)
+                     np.array(gems, np.float32), "depth" if depth else "triangulation", levels, corner_kind)
 
 
-def triangulate(views: list[View], corners: list[tuple[np.ndarray, np.ndarray, int]]
+def triangulate(views: list[View], corners: list[tuple[np.ndarray, np.ndarray, int]], corner_kind: str = "orb"
                 ) -> list[tuple[np.ndarray, np.ndarray]]:
     """(descriptors, world points) of the corners that triangulate, for each of the keyframes ``views``, from
-    their ``corners`` = (uv, descriptors, image width).
+    their ``corners`` = (uv, descriptors of ``corner_kind``, image width).
 
     A keyframe's corner is matched (ratio test) with the corners of the ``PARTNERS`` other keyframes nearest it
     by :func:`view_distance` (keyframes, not all training views: the next views of a video are too close for a
@@ -145,7 +152,7 @@ def triangulate(views: list[View], corners: list[tuple[np.ndarray, np.ndarray, i
     for v, (uv, _, _) in zip(views, corners):
         r = np.c_[uv, np.ones(len(uv))] @ np.linalg.inv(v.K).T
         rays.append(r / np.linalg.norm(r, axis=1, keepdims=True))
-    matcher = cv2.BFMatcher(cv2.NORM_HAMMING)
+    match = matcher(corner_kind)
     out = []
     for i, (uv_i, des_i, width) in enumerate(corners):
         obs: list[list[tuple[int, int]]] = [[] for _ in range(len(uv_i))]  # (view, corner) per corner
@@ -153,7 +160,7 @@ def triangulate(views: list[View], corners: list[tuple[np.ndarray, np.ndarray, i
             uv_j, des_j, _ = corners[j]
             if len(des_i) < 2 or len(des_j) < 2:
                 continue
-            good = [m[0] for m in matcher.knnMatch(des_i, des_j, k=2)
+            good = [m[0] for m in match.knnMatch(des_i, des_j, k=2)
                     if len(m) == 2 and m[0].distance < RATIO * m[1].distance]
             if not good:
                 continue
@@ -171,7 +178,7 @@ def triangulate(views: list[View], corners: list[tuple[np.ndarray, np.ndarray, i
             if X is not None:
                 keep.append(a)
                 xyz.append(X)
-        out.append((des_i[keep].reshape(-1, 32), np.array(xyz, np.float64).reshape(-1, 3)))
+        out.append((des_i[keep].reshape(-1, DESCRIPTOR_BYTES[corner_kind]), np.array(xyz, np.float64).reshape(-1, 3)))
     return out
 
 

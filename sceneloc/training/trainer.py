@@ -245,7 +245,7 @@ def _train(scene, model_path, minutes, iterations, supervision, device, resume, 
         keyframes, keyframe_s = _build_keyframes(scene, net, ts, cfg, progress, exclude=left_out)
     if keyframes is not None:
         meta["keyframes"] = {"count": len(keyframes), "points": int(keyframes.offsets[-1]),
-                             "seconds": keyframe_s, "lift": keyframes.lift}
+                             "seconds": keyframe_s, "lift": keyframes.lift, "corner_kind": keyframes.corner_kind}
     nbytes = save_model(model_path, net.eval(), meta, keyframes=keyframes)
     ckpt.unlink(missing_ok=True)
     return TrainResult(model_path=model_path, iterations=state["step"], seconds=state["elapsed"],

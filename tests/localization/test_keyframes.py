@@ -177,6 +177,31 @@ def test_model_file_round_trip_and_damage(tmp_path, keyframes):
         load_model(tmp_path / "bad.pt")
 
 
+def test_model_file_from_before_corner_kinds_is_orb(tmp_path, kf_scene, keyframes):
+    """A file written before keyframes named their corner kind loads as ORB, and its queries detect and match
+    ORB corners; a file whose descriptors do not fit its kind is damaged."""
+    from sceneloc.errors import InputError
+    from sceneloc.network.model import SceneCoordNet
+
+    scene = load_scene(kf_scene)
+    net = SceneCoordNet(center=(0.0, 0.0, 1.0), scale=2.0, encoder_width=8, channels=64, head_hidden=64).eval()
+    meta = {"arch": {"encoder_width": 8, "channels": 64, "head_hidden": 64}, "train_size": [320, 240],
+            "K": scene.K.tolist()}
+    save_model(tmp_path / "m.pt", net, meta, keyframes=keyframes)
+    payload = read_model_payload(tmp_path / "m.pt")
+    assert payload["keyframes"].pop("corner_kind") == "orb"
+    write_payload(tmp_path / "old.pt", payload)
+    old = load_model(tmp_path / "old.pt").keyframes
+    assert old.corner_kind == "orb" and old.detector().descriptorSize() == 32
+    f = scene.test[2]
+    r = refine_pose(old, _gray(scene, f), scene.K, _perturbed(f.cam_from_world, 0.04, 1.5))
+    assert r.ok and pose_error(r.cam_from_world, f.cam_from_world)[0] < 0.01
+    payload["keyframes"]["corner_kind"] = "sift"  # 32-byte rows are no SIFT descriptors
+    write_payload(tmp_path / "bad.pt", payload)
+    with pytest.raises(InputError, match="damaged"):
+        load_model(tmp_path / "bad.pt")
+
+
 def test_cli_refine_keyframes_needs_them(tmp_path, kf_scene):
     from sceneloc.network.model import SceneCoordNet
 
