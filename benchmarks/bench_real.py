@@ -11,10 +11,12 @@
 5. The raw test photos, as a user has them (``--raw``): sceneloc through the training map's lens (the model
    file's camera, ``--camera auto``) and as pinhole photos (``--camera none``: EXIF focal, else the training
    camera), and the SIFT baseline on the photos undistorted through the same map camera.
-6. With ``--corners orb sift``: each model's keyframes rebuilt by the same network from corners of each kind
-   named (the training views training used, written beside the model as ``MODEL.<kind>.pt``), and the test
-   images localized with them as in 4 and 5: the corner kind's effect with the network held fixed. ``sift-sfm``
-   takes the SIFT corners' world points from the map's own SfM points instead of triangulating them again.
+6. With ``--corners orb sift-triangulated sift:1000 ...``: each model's keyframes rebuilt by the same network
+   from each variant's corners (the training views training used, written beside the model as
+   ``MODEL.<variant>.pt``), and the test images localized with them as in 4 and 5: the corners' effect with the
+   network held fixed. ``sift`` is what a map folder of SfM gets (SIFT corners, the map's points where a corner
+   sits on an SfM observation, triangulated elsewhere), ``sift-triangulated`` triangulates every corner, ``orb``
+   is what it got before (8 scales); ``:COUNT`` sets the corners per view (and the queries').
 
 SfM has no metric scale, so translation errors are given relative to the spread of the training cameras
 (the RMS distance of their centres to their mean); rotation errors are in degrees. Writes the result JSON
@@ -30,7 +32,6 @@ import sys
 import time
 from pathlib import Path
 
-import cv2
 import numpy as np
 import pycolmap
 
@@ -42,8 +43,8 @@ from sceneloc.localization.lens import MapCamera, camera_for_size
 from sceneloc.localization.localizer import Localizer
 from sceneloc.localization.trust import untrusted
 from sceneloc.mapping.build import map_images
-from sceneloc.mapping.map_folder import MapData, load_map, map_lenses
-from sceneloc.network.keyframes import MAX_KEYFRAMES, Keyframes, detect, detector
+from sceneloc.mapping.map_folder import load_map, map_lenses
+from sceneloc.network.keyframes import MAX_KEYFRAMES
 from sceneloc.network.model import fuse_conv_bn
 from sceneloc.network.model_file import load_model, read_model_payload
 from sceneloc.scenes.sevenscenes import read_color
@@ -57,7 +58,6 @@ import common  # noqa: E402
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
 WRONG_T_REL = 0.05  # of the camera spread: Lund's three wrong poses of 2026-12-18 were 11-18% off
 RIGHT_T_REL = 0.01  # of the camera spread: a pose this close counts as right
-SFM_PX = 1.0  # a SIFT corner takes the SfM point of a map observation this close (px), for --corners sift-sfm
 
 
 def _num(x: float) -> float | None:
@@ -93,42 +93,31 @@ def trusted_poses(results, keyframes_tried: bool) -> list[np.ndarray | None]:
                                                         keyframes_tried) else None for x in results]
 
 
-def sfm_lifted(kf: Keyframes, m: MapData) -> Keyframes:
-    """``kf`` (SIFT keyframes of map ``m``'s images) with each keyframe's corners and world points replaced by its
-    SIFT corners that lie within ``SFM_PX`` of one of the image's SfM observations, and that observation's point:
-    the map's bundle-adjusted points, with descriptors of the extractor queries use."""
-    by_name = {im.name: im for im in m.images}
-    rows = m.point_index()
-    det = detector("sift")
-    descriptors, xyz = [], []
-    for name in kf.names:
-        im = by_name[name]
-        uv, des = detect(cv2.cvtColor(read_color(im.path), cv2.COLOR_RGB2GRAY), det)
-        d2 = ((uv[:, None, :] - im.keypoints_xy[None, :, :]) ** 2).sum(-1)
-        near = d2.argmin(1) if d2.size else np.zeros(len(uv), np.int64)
-        ok = d2[np.arange(len(uv)), near] <= SFM_PX ** 2 if d2.size else np.zeros(len(uv), bool)
-        descriptors.append(des[ok])
-        xyz.append(m.xyz[[rows[int(p)] for p in im.point_ids[near[ok]]]].reshape(-1, 3))
-    offsets = np.cumsum([0] + [len(d) for d in descriptors]).astype(np.int64)
-    return Keyframes(list(kf.names), kf.world_from_cam, offsets, np.concatenate(descriptors),
-                     np.concatenate(xyz).astype(np.float32), kf.gem, "sfm", kf.orb_levels, "sift")
+def corner_variant(text: str) -> tuple[str, int | None, bool]:
+    """``"sift"``, ``"orb:2000"``, ``"sift-triangulated:4000"`` -> (corner kind, corners per view or None for the
+    kind's default, whether SIFT corners on SfM observations take the map's points)."""
+    kind, _, count = text.partition(":")
+    if kind not in ("orb", "sift", "sift-triangulated") or (count and not count.isdigit()):
+        raise argparse.ArgumentTypeError(f"{text}: not orb, sift or sift-triangulated, with an optional :COUNT")
+    return kind.split("-")[0], int(count) if count else None, kind != "sift-triangulated"
 
 
-def with_corners(model: Path, map_dir: Path, kind: str, exclude: set[str]) -> tuple[Path, float, int]:
-    """``model`` with its keyframes rebuilt from ``kind`` corners by its own network, written to
-    ``MODEL.<kind>.pt``: (that path, seconds to build them, keyframe points)."""
+def with_corners(model: Path, map_dir: Path, variant: str, exclude: set[str]) -> tuple[Path, float, int]:
+    """``model`` with its keyframes rebuilt by its own network from the corners ``variant`` names
+    (:func:`corner_variant`), written to ``MODEL.<variant>.pt``: (that path, seconds to build them, keyframe
+    points)."""
+    kind, count, use_map_points = corner_variant(variant)
     loaded = load_model(model)
     t0 = time.perf_counter()
     kf = build_keyframes(map_dir, fuse_conv_bn(loaded.net.encoder).eval(), loaded.K, MAX_KEYFRAMES, progress=False,
-                         use_depth=False, exclude=exclude, corner_kind=kind.split("-")[0])
-    if kind == "sift-sfm":
-        kf = sfm_lifted(kf, load_map(map_dir))
+                         use_depth=False, exclude=exclude, corner_kind=kind, corners_per_view=count,
+                         use_map_points=use_map_points)
     secs = time.perf_counter() - t0
     payload = read_model_payload(model)
     payload["keyframes"] = kf.to_payload()
     payload["meta"]["keyframes"] = {"count": len(kf), "points": int(kf.offsets[-1]), "seconds": round(secs, 1),
                                     "lift": kf.lift, "corner_kind": kf.corner_kind}
-    out = model.with_suffix(f".{kind}.pt")
+    out = model.with_suffix(f".{variant.replace(':', '_')}.pt")
     write_payload(out, payload)
     return out, secs, int(kf.offsets[-1])
 
@@ -143,10 +132,16 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--out", default="runs/bench_real")
     ap.add_argument("--raw", action="store_true", help="also localize the raw test photos (step 5)")
-    ap.add_argument("--corners", nargs="*", default=[], choices=["orb", "sift", "sift-sfm"],
-                    help="also localize with each model's keyframes rebuilt from these corners (step 6)")
+    ap.add_argument("--corners", nargs="*", default=[], type=str, metavar="VARIANT",
+                    help="also localize with each model's keyframes rebuilt from these corners (step 6): orb, sift "
+                         "or sift-triangulated, each with an optional :COUNT")
     common.add_results_argument(ap)
     args = ap.parse_args()
+    for v in args.corners:  # a bad variant fails now, not after training
+        try:
+            corner_variant(v)
+        except argparse.ArgumentTypeError as e:
+            ap.error(str(e))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     names = sorted(p.name for p in Path(args.images).iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
@@ -221,8 +216,9 @@ def main() -> None:
                 rows[key] = {**build, "intrinsics": sorted({x.intrinsics_source for x in results}),
                              **score(trusted_poses(results, loc.refine == "keyframes"), results)}
                 print(key, {k: v for k, v in rows[key].items() if k != "evidence_per_image"}, flush=True)
-        for kind in args.corners:  # the same network, keyframes of another corner kind
-            other, secs, points = with_corners(model, out / "map_train", kind, set(build["excluded"]) | set(build["held_out"]))
+        for kind in args.corners:  # the same network, keyframes of other corners
+            other, secs, points = with_corners(model, out / "map_train", kind,
+                                               set(build["excluded"]) | set(build["held_out"]))
             kf_build = {"keyframes_s": round(secs, 1), "keyframe_points": points}
             loc = Localizer(other, device="cpu", trust=False)
             results = [loc.localize(im.path, K=im.K) for _, im in queries]

@@ -45,12 +45,14 @@ def _matches(kf: Keyframes, ids, uv_n2: np.ndarray, des: np.ndarray, K: np.ndarr
     prior, and matching costs less.
     """
     matcher = kf.matcher()
+    des = kf.matchable(des)
     q32 = uv_n2.astype(np.float32)
     q, p = [], []
     for i in ids:
         kdes, kxyz = kf.features(int(i))
         if len(kdes) < 2:
             continue
+        kdes = kf.matchable(kdes)
         mask = None
         if cam_from_world is not None:
             proj, z = project(K, cam_from_world, kxyz.astype(np.float64))

@@ -28,9 +28,12 @@ ORB_LEVELS_PHOTOS = 8
 # photo collections get SIFT corners instead (training.keyframes picks them): with 8 ORB scales the keyframes still
 # confirmed only 3-4 of Lund's 8 held-out photos (docs/experiments/2026-12-18_sift-keyframes.md); video keeps
 # ORB, several times faster to detect, at the one scale measured best there (ORB_LEVELS)
-SIFT_FEATURES = 1000  # per keyframe and per query, as for ORB
+# per keyframe and per query: 2000 gave the keyframes twice the points and inliers of 1000, for 15 ms more a query
+# (docs/experiments/2026-12-18_sift-keyframes.md)
+SIFT_FEATURES = 2000
 CORNER_KINDS = ("orb", "sift")  # the corner kinds keyframes (and so their queries) may use
 DESCRIPTOR_BYTES = {"orb": 32, "sift": 128}  # uint8 per corner
+CORNERS_PER_VIEW = {"orb": ORB_FEATURES, "sift": SIFT_FEATURES}  # each kind's default
 RATIO = 0.8  # Lowe's ratio test, on Hamming (ORB) or L2 (SIFT) distances
 DEPTH_EDGE = 0.05  # a corner whose 5x5 neighbourhood spans more depth than this share of its own is on an edge
 GEM_P = 3.0
@@ -47,9 +50,12 @@ class Keyframes:
     descriptors: np.ndarray  # (M, DESCRIPTOR_BYTES[corner_kind]) uint8: ORB's bits, or SIFT's histogram
     xyz: np.ndarray  # (M, 3) float32 world points, metres
     gem: np.ndarray  # (N, C) float32, unit length
-    lift: str = "depth"  # where the points came from: "depth" maps or "triangulation" from the training poses
+    # where the points came from: "depth" maps, "triangulation" from the training poses, or "map+triangulation"
+    # (the map folder's SfM points where a SIFT corner sits on one of its observations, triangulated elsewhere)
+    lift: str = "depth"
     orb_levels: int = ORB_LEVELS  # the scales ORB looked at, in keyframes and so in queries
     corner_kind: str = "orb"  # "orb" or "sift": queries detect the same (files before it: ORB)
+    corners_per_view: int = ORB_FEATURES  # the detector's corner count, in keyframes and so in queries
 
     def __len__(self) -> int:
         return len(self.names)
@@ -71,7 +77,8 @@ class Keyframes:
                 "offsets": torch.from_numpy(self.offsets.astype(np.int64)),
                 "descriptors": torch.from_numpy(np.ascontiguousarray(self.descriptors, np.uint8)),
                 "xyz": torch.from_numpy(self.xyz.astype(np.float32)), "gem": torch.from_numpy(self.gem.astype(np.float16)),
-                "lift": self.lift, "orb_levels": int(self.orb_levels), "corner_kind": self.corner_kind}
+                "lift": self.lift, "orb_levels": int(self.orb_levels), "corner_kind": self.corner_kind,
+                "corners_per_view": int(self.corners_per_view)}
 
     @classmethod
     def from_payload(cls, d: dict) -> "Keyframes":
@@ -80,6 +87,7 @@ class Keyframes:
                  int(d.get("orb_levels", ORB_LEVELS)), str(d.get("corner_kind", "orb")))
         if kf.corner_kind not in CORNER_KINDS:
             raise ValueError(f"keyframes of unknown corner kind {kf.corner_kind!r} (known: {', '.join(CORNER_KINDS)})")
+        kf.corners_per_view = int(d.get("corners_per_view", CORNERS_PER_VIEW[kf.corner_kind]))
         n, m = len(kf.names), int(kf.offsets[-1])
         if not (kf.world_from_cam.shape == (n, 4, 4) and kf.offsets.shape == (n + 1,) and kf.gem.shape[0] == n
                 and kf.descriptors.shape == (m, DESCRIPTOR_BYTES[kf.corner_kind]) and kf.xyz.shape == (m, 3)):
@@ -87,11 +95,14 @@ class Keyframes:
         return kf
 
     def detector(self):
-        """A detector of the keyframes' corner kind and scales, for queries matched with them."""
-        return detector(self.corner_kind, self.orb_levels)
+        """A detector of the keyframes' corner kind, count and scales, for queries matched with them."""
+        return detector(self.corner_kind, self.orb_levels, self.corners_per_view)
 
     def matcher(self) -> cv2.BFMatcher:
         return matcher(self.corner_kind)
+
+    def matchable(self, descriptors: np.ndarray) -> np.ndarray:
+        return matchable(descriptors, self.corner_kind)
 
 
 def view_distance(world_from_cam_n44: np.ndarray, world_from_cam_44: np.ndarray) -> np.ndarray:
@@ -106,25 +117,38 @@ def orb(features: int = ORB_FEATURES, levels: int = ORB_LEVELS):
 
 
 def sift(features: int = SIFT_FEATURES):
-    """OpenCV's SIFT with Lowe's defaults and uint8 descriptors: OpenCV scales the normalised histogram by 512
-    and rounds it to integers of at most 255 either way, so uint8 stores them exactly in a quarter of float32's
-    bytes."""
+    """OpenCV's SIFT (``features`` corners) with Lowe's parameters and uint8 descriptors:
+    OpenCV scales the normalised histogram by 512 and rounds it to integers of at most 255 either way, so uint8
+    stores them exactly in a quarter of float32's bytes.
+
+    Precise upscaling: OpenCV's default doubling of the image puts every corner a quarter pixel off (up and
+    left), against COLMAP's corners of the same image and against the true position; with it they agree
+    (docs/experiments/2026-12-18_sift-keyframes.md), which is what lets keyframes take the map's points.
+    """
     # by keyword: positionally, OpenCV's first overload would take CV_8U (0) for enable_precise_upscale
-    return cv2.SIFT_create(nfeatures=features, nOctaveLayers=3, contrastThreshold=0.04, edgeThreshold=10.0, sigma=1.6,
-                           descriptorType=cv2.CV_8U)
+    return cv2.SIFT_create(nfeatures=features, nOctaveLayers=3, contrastThreshold=0.04,
+                           edgeThreshold=10.0, sigma=1.6, descriptorType=cv2.CV_8U, enable_precise_upscale=True)
 
 
-def detector(corner_kind: str = "orb", levels: int = ORB_LEVELS):
-    """The corner detector of one kind (``CORNER_KINDS``): ORB with ``levels`` scales, or SIFT."""
+def detector(corner_kind: str = "orb", levels: int = ORB_LEVELS, features: int | None = None):
+    """The corner detector of one kind (``CORNER_KINDS``): ORB with ``levels`` scales, or SIFT; ``features``
+    corners (default: ``ORB_FEATURES``, ``SIFT_FEATURES``)."""
     if corner_kind not in CORNER_KINDS:
         raise ValueError(f"unknown corner kind {corner_kind!r} (known: {', '.join(CORNER_KINDS)})")
-    return sift() if corner_kind == "sift" else orb(levels=levels)
+    features = features or CORNERS_PER_VIEW[corner_kind]
+    return sift(features) if corner_kind == "sift" else orb(features, levels)
 
 
 def matcher(corner_kind: str = "orb") -> cv2.BFMatcher:
-    """Exact nearest neighbours with the kind's distance: Hamming for ORB's bits, L2 for SIFT's histograms
-    (OpenCV computes it on the uint8 rows directly)."""
+    """Exact nearest neighbours with the kind's distance: Hamming for ORB's bits, L2 for SIFT's histograms (give
+    it :func:`matchable` rows)."""
     return cv2.BFMatcher(cv2.NORM_L2 if corner_kind == "sift" else cv2.NORM_HAMMING)
+
+
+def matchable(descriptors: np.ndarray, corner_kind: str = "orb") -> np.ndarray:
+    """Descriptors as the matcher takes them fastest: SIFT's uint8 rows as float32, since OpenCV's L2 on uint8
+    took several times as long (docs/experiments/2026-12-18_sift-keyframes.md); ORB's bits as they are."""
+    return descriptors.astype(np.float32) if corner_kind == "sift" else descriptors
 
 
 def detect(gray_hw: np.ndarray, detector=None) -> tuple[np.ndarray, np.ndarray]:

@@ -5,7 +5,9 @@ SIFT's in photo collections (map folders of SfM), whose views are metres apart a
 Where training uses depth maps, a corner's point is read from its view's depth (:func:`sceneloc.keyframes.lift`).
 Without depth (``sceneloc map`` folders, or ``--supervision none|sfm``) it is triangulated from the training
 poses: each keyframe's corners are matched with those of its nearest keyframes, kept where they fit the
-epipolar geometry of the two poses, and triangulated from all the views that agree (:func:`triangulate`).
+epipolar geometry of the two poses, and triangulated from all the views that agree (:func:`triangulate`). A
+SIFT corner that sits on one of its map folder image's SfM observations takes that observation's point instead
+(:func:`on_map_points`): the map's points are bundle-adjusted with all the views.
 """
 from __future__ import annotations
 
@@ -22,6 +24,7 @@ from tqdm import tqdm
 from sceneloc.geometry import invert_rigid, to_rigid3d
 from sceneloc.mapping.map_folder import load_map
 from sceneloc.network.keyframes import (
+    CORNERS_PER_VIEW,
     DESCRIPTOR_BYTES,
     MAX_KEYFRAMES,
     ORB_LEVELS,
@@ -32,6 +35,7 @@ from sceneloc.network.keyframes import (
     detector,
     gem,
     lift,
+    matchable,
     matcher,
     view_distance,
 )
@@ -47,6 +51,10 @@ EPIPOLAR_PX = 2.0  # at 640 px width: Sampson distance of a match under the two 
 REPROJECTION_PX = 2.0  # at 640 px width: a triangulated point must reproject this close in every view it uses
 MIN_ANGLE_DEG = 2.0  # rays meeting at less than this angle fix the depth too loosely
 MIN_VIEWS = 2  # the keyframe itself and at least one partner that agrees
+# a SIFT corner this close (px) to an SfM observation of its view is that observation: OpenCV's and COLMAP's
+# corners of one image, both from the upsampled octave, agree to a tenth of a pixel or differ by pixels
+# (docs/experiments/2026-12-18_sift-keyframes.md)
+MAP_POINT_PX = 0.5
 
 
 @dataclass
@@ -58,6 +66,8 @@ class View:
     K: np.ndarray  # of the image load_rgb gives
     world_from_cam: np.ndarray
     load_depth: Callable[[], np.ndarray] | None = None  # metres at the colour image's pixels, 0 = invalid
+    # a map folder image's SfM observations: (uv_n2 in COLMAP's pixel convention, their points xyz_n3)
+    map_points: tuple[np.ndarray, np.ndarray] | None = None
 
 
 def training_views(root: str | Path, use_depth: bool) -> tuple[list[View], bool] | None:
@@ -76,7 +86,9 @@ def training_views(root: str | Path, use_depth: bool) -> tuple[list[View], bool]
         # a map of a scene's frames from their known poses is that scene's video, whose views see each surface at
         # the scale of its neighbours: one ORB scale, as for the scene itself (docs/results.md, "Without depth maps")
         photos = not (m.meta.get("options") or {}).get("poses_from")
-        return [View(im.name, lambda im=im: read_color(im.path), im.K, np.linalg.inv(im.cam_from_world))
+        rows = m.point_index()
+        return [View(im.name, lambda im=im: read_color(im.path), im.K, np.linalg.inv(im.cam_from_world),
+                     map_points=(im.keypoints_xy, m.xyz[[rows[int(p)] for p in im.point_ids]].reshape(-1, 3)))
                 for im in m.images if im.registered], photos
     return None
 
@@ -84,15 +96,18 @@ def training_views(root: str | Path, use_depth: bool) -> tuple[list[View], bool]
 @torch.no_grad()
 def build_keyframes(root, encoder: torch.nn.Module, net_K: np.ndarray, max_keyframes: int = MAX_KEYFRAMES,
                     progress: bool = True, use_depth: bool = True, exclude: set[str] = frozenset(),
-                    corner_kind: str | None = None) -> Keyframes | None:
+                    corner_kind: str | None = None, corners_per_view: int | None = None,
+                    use_map_points: bool = True) -> Keyframes | None:
     """Keyframes from up to ``max_keyframes`` evenly spaced training views of ``root``, or None where there are
     no views (or fewer than two to triangulate from, or no corner with a point).
 
     ``encoder`` (BatchNorm folded, eval mode) gives the global descriptors at the network's scale ``net_K``,
     as :func:`sceneloc.model.predict_query` does for a query. Points come from the depth maps where
-    ``use_depth`` and the views have them, else by :func:`triangulate`; ``Keyframes.lift`` says which. The
+    ``use_depth`` and the views have them, else by :func:`points_without_depth`; ``Keyframes.lift`` says which. The
     corners are of ``corner_kind`` ("orb" or "sift"); None picks by the views: SIFT in photo collections, ORB (one
-    scale) in video. ORB in a photo collection looks at ``ORB_LEVELS_PHOTOS`` scales.
+    scale) in video. ORB in a photo collection looks at ``ORB_LEVELS_PHOTOS`` scales. ``corners_per_view``
+    overrides the detector's corner count (``CORNERS_PER_VIEW``), and ``use_map_points`` False
+    triangulates every SIFT corner, those on SfM observations too (both for studies: benchmarks/bench_real.py).
     """
     found = training_views(root, use_depth) if max_keyframes > 0 else None
     if not found or not found[0]:
@@ -110,7 +125,8 @@ def build_keyframes(root, encoder: torch.nn.Module, net_K: np.ndarray, max_keyfr
     device = next(encoder.parameters()).device
     levels = ORB_LEVELS_PHOTOS if photos else ORB_LEVELS
     corner_kind = corner_kind or ("sift" if photos else "orb")
-    det = detector(corner_kind, levels)
+    corners_per_view = corners_per_view or CORNERS_PER_VIEW[corner_kind]
+    det = detector(corner_kind, levels, corners_per_view)
     picked, corners, detected, gems = [views[i] for i in idx], [], [], []
     for v in tqdm(picked, desc="train: keyframes", unit="view", disable=not progress):
         rgb = v.load_rgb()
@@ -122,21 +138,53 @@ def build_keyframes(root, encoder: torch.nn.Module, net_K: np.ndarray, max_keyfr
             detected.append((uv, des, rgb.shape[1]))
         x = to_network_input(resize_for_network(rgb, v.K, net_K)).to(device)
         gems.append(gem(encoder(x.contiguous(memory_format=torch.channels_last))))
+    how = "depth"
     if not depth:
-        corners = triangulate(picked, detected, corner_kind)
+        corners, how = points_without_depth(picked, detected, corner_kind, use_map_points)
     offsets = np.cumsum([0] + [len(d) for d, _ in corners]).astype(np.int64)
     if offsets[-1] == 0:
         return None
     return Keyframes([v.name for v in picked], np.array([v.world_from_cam for v in picked]), offsets,
                      np.concatenate([d for d, _ in corners]).reshape(-1, DESCRIPTOR_BYTES[corner_kind]),
                      np.concatenate([p for _, p in corners]).reshape(-1, 3).astype(np.float32),
-                     np.array(gems, np.float32), "depth" if depth else "triangulation", levels, corner_kind)
+                     np.array(gems, np.float32), how, levels, corner_kind, corners_per_view)
+
+
+def points_without_depth(views: list[View], corners: list[tuple[np.ndarray, np.ndarray, int]], corner_kind: str,
+                         use_map_points: bool = True) -> tuple[list[tuple[np.ndarray, np.ndarray]], str]:
+    """(descriptors, world points) of each keyframe's corners that have a point, and where the points came from
+    (``Keyframes.lift``): :func:`triangulate`, and for SIFT corners on one of their view's SfM observations
+    (:func:`on_map_points`) that observation's point instead: the map's own points, bundle-adjusted with every
+    view and seen from more of them. (COLMAP's corners are SIFT's too; ORB's do not sit on them.)"""
+    out, used_map = [], False
+    for v, (uv, des, _), (idx, xyz_tri) in zip(views, corners, triangulate(views, corners, corner_kind)):
+        xyz = np.full((len(uv), 3), np.nan)
+        xyz[idx] = xyz_tri
+        if use_map_points and corner_kind == "sift" and v.map_points is not None:
+            on, xyz_map = on_map_points(uv, *v.map_points)
+            xyz[on] = xyz_map
+            used_map = used_map or len(on) > 0
+        ok = np.isfinite(xyz[:, 0])
+        out.append((des[ok], xyz[ok]))
+    return out, "map+triangulation" if used_map else "triangulation"
+
+
+def on_map_points(uv_n2: np.ndarray, map_uv_m2: np.ndarray, map_xyz_m3: np.ndarray,
+                  max_px: float = MAP_POINT_PX) -> tuple[np.ndarray, np.ndarray]:
+    """The corners ``uv_n2`` within ``max_px`` of one of a view's SfM observations ``map_uv_m2``: their indices and
+    the nearest observation's point."""
+    if not len(uv_n2) or not len(map_uv_m2):
+        return np.zeros(0, np.int64), np.zeros((0, 3))
+    # exact nearest neighbours in the image plane, without a corners-by-observations array (maps hold thousands)
+    nearest = cv2.BFMatcher(cv2.NORM_L2).match(uv_n2.astype(np.float32), map_uv_m2.astype(np.float32))
+    pairs = np.array([(m.queryIdx, m.trainIdx) for m in nearest if m.distance <= max_px], np.int64).reshape(-1, 2)
+    return pairs[:, 0], map_xyz_m3[pairs[:, 1]]
 
 
 def triangulate(views: list[View], corners: list[tuple[np.ndarray, np.ndarray, int]], corner_kind: str = "orb"
                 ) -> list[tuple[np.ndarray, np.ndarray]]:
-    """(descriptors, world points) of the corners that triangulate, for each of the keyframes ``views``, from
-    their ``corners`` = (uv, descriptors of ``corner_kind``, image width).
+    """(indices, world points) of the corners that triangulate, for each of the keyframes ``views``, from their
+    ``corners`` = (uv, descriptors of ``corner_kind``, image width).
 
     A keyframe's corner is matched (ratio test) with the corners of the ``PARTNERS`` other keyframes nearest it
     by :func:`view_distance` (keyframes, not all training views: the next views of a video are too close for a
@@ -153,6 +201,7 @@ def triangulate(views: list[View], corners: list[tuple[np.ndarray, np.ndarray, i
         r = np.c_[uv, np.ones(len(uv))] @ np.linalg.inv(v.K).T
         rays.append(r / np.linalg.norm(r, axis=1, keepdims=True))
     match = matcher(corner_kind)
+    rows = [matchable(des, corner_kind) for _, des, _ in corners]  # as the matcher takes them
     out = []
     for i, (uv_i, des_i, width) in enumerate(corners):
         obs: list[list[tuple[int, int]]] = [[] for _ in range(len(uv_i))]  # (view, corner) per corner
@@ -160,7 +209,7 @@ def triangulate(views: list[View], corners: list[tuple[np.ndarray, np.ndarray, i
             uv_j, des_j, _ = corners[j]
             if len(des_i) < 2 or len(des_j) < 2:
                 continue
-            good = [m[0] for m in match.knnMatch(des_i, des_j, k=2)
+            good = [m[0] for m in match.knnMatch(rows[i], rows[j], k=2)
                     if len(m) == 2 and m[0].distance < RATIO * m[1].distance]
             if not good:
                 continue
@@ -178,7 +227,7 @@ def triangulate(views: list[View], corners: list[tuple[np.ndarray, np.ndarray, i
             if X is not None:
                 keep.append(a)
                 xyz.append(X)
-        out.append((des_i[keep].reshape(-1, DESCRIPTOR_BYTES[corner_kind]), np.array(xyz, np.float64).reshape(-1, 3)))
+        out.append((np.array(keep, np.int64), np.array(xyz, np.float64).reshape(-1, 3)))
     return out
 
 

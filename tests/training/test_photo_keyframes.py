@@ -1,5 +1,6 @@
-"""Keyframes of a photo collection (sceneloc/training/keyframes.py): SIFT corners whose triangulated points lie on
-the rendered surfaces as the other views see them, queries localized with them at another scale, the model file."""
+"""Keyframes of a photo collection (sceneloc/training/keyframes.py): SIFT corners whose points (the map's, or
+triangulated) lie on the rendered surfaces as the other views see them, queries localized with them at another
+scale, the model file."""
 import json
 
 import cv2
@@ -17,7 +18,7 @@ from sceneloc.network.model import SceneCoordNet, encoder_arch, fuse_conv_bn, to
 from sceneloc.network.model_file import load_model, save_model
 from sceneloc.network.predict import resize_for_network
 from sceneloc.scenes.sevenscenes import load_scene
-from sceneloc.training.keyframes import build_keyframes, training_views
+from sceneloc.training.keyframes import build_keyframes, on_map_points, training_views
 
 
 @pytest.fixture(scope="module")
@@ -68,13 +69,24 @@ def _stem(name: str) -> str:
 def test_photo_collection_gets_sift_keyframes(photo_map, sift_keyframes):
     assert training_views(photo_map, use_depth=False)[1] is True
     kf = sift_keyframes
-    assert kf.corner_kind == "sift" and kf.lift == "triangulation" and len(kf) == 20
+    # the map's points where a corner sits on one of its view's SfM observations, triangulated elsewhere
+    assert kf.corner_kind == "sift" and kf.lift == "map+triangulation" and len(kf) == 20
     assert kf.descriptors.dtype == np.uint8 and kf.descriptors.shape == (kf.offsets[-1], DESCRIPTOR_BYTES["sift"])
-    assert kf.offsets[-1] >= 20 * 50, kf.offsets[-1]  # a usable share of the corners triangulates
+    assert kf.offsets[-1] >= 20 * 50, kf.offsets[-1]  # a usable share of the corners has a point
+
+
+def test_on_map_points_takes_the_nearest_observation_within_half_a_pixel():
+    uv = np.array([[10.0, 10.0], [50.0, 50.0], [90.0, 20.0], [30.0, 70.0]])
+    map_uv = np.array([[50.3, 49.9], [10.1, 10.2], [90.0, 20.9], [30.0, 70.0], [30.4, 70.0]])
+    map_xyz = np.arange(15.0).reshape(5, 3)
+    idx, xyz = on_map_points(uv, map_uv, map_xyz)
+    # corner 2 is 0.9 px from its nearest observation: another corner, not that one
+    assert idx.tolist() == [0, 1, 3] and np.array_equal(xyz, map_xyz[[1, 0, 3]])
+    assert len(on_map_points(uv, np.zeros((0, 2)), np.zeros((0, 3)))[0]) == 0
 
 
 def test_sift_points_land_on_the_surface_other_views_see(kf_scene, sift_keyframes):
-    """Each keyframe's triangulated points, projected into the training views next to it (not keyframes: every
+    """Each keyframe's points, projected into the training views next to it (not keyframes: every
     other view is one), have the depth those views' rendered depth maps hold where they see them."""
     scene = load_scene(kf_scene)
     names = [f.name for f in scene.train]
