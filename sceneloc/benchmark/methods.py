@@ -87,8 +87,10 @@ def run_sceneloc(scene: Scene, train_source: Path, model_path: Path, reuse: bool
     localizer = Localizer(model_path, device=device, precision=precision, refine=refine)
     run.notes.append(f"queries with the encoder in {localizer.precision}")
     if localizer.refine == "keyframes":
-        how = "lifted with depth maps" if localizer.model.keyframes.lift == "depth" else "triangulated from the training poses"
-        run.notes.append(f"poses refined with corner matches against the model's keyframes ({how})")
+        kf = localizer.model.keyframes
+        how = {"depth": "lifted with depth maps", "map+triangulation": "the map's points, else triangulated"}.get(
+            kf.lift, "triangulated from the training poses")
+        run.notes.append(f"poses refined with {kf.corner_kind.upper()} matches against the model's keyframes ({how})")
     else:
         run.notes.append("poses from the network alone (no keyframe refinement)")
 

@@ -25,11 +25,12 @@ ORB_LEVELS = 1
 # surfaces at other scales; on Lund one scale matched no held-out photo, 8 scales (ORB's default) some
 # (docs/experiments/2026-12-18_guided-matching-75-keyframes.md)
 ORB_LEVELS_PHOTOS = 8
-# photo collections get SIFT corners instead (training.keyframes picks them): with 8 ORB scales the keyframes still
-# confirmed only 3-4 of Lund's 8 held-out photos (docs/experiments/2026-12-18_sift-keyframes.md); video keeps
-# ORB, several times faster to detect, at the one scale measured best there (ORB_LEVELS)
-# per keyframe and per query: 2000 gave the keyframes twice the points and inliers of 1000, for 15 ms more a query
-# (docs/experiments/2026-12-18_sift-keyframes.md)
+# photo collections get SIFT corners instead (training.keyframes picks them): with 8 ORB scales, and with more ORB
+# corners, the keyframes still confirmed too few of Lund's held-out photos; SIFT's, with the map's own points,
+# more (docs/experiments/2026-12-18_sift-keyframes.md). Video keeps ORB, an order of magnitude faster to detect,
+# at the one scale measured best there (ORB_LEVELS)
+# per keyframe and per query: 2000 gave more keyframe points and inliers than 1000 for a little more time; 4000
+# more again, for 2.7 times the keyframes' build time (docs/experiments/2026-12-18_sift-keyframes.md)
 SIFT_FEATURES = 2000
 CORNER_KINDS = ("orb", "sift")  # the corner kinds keyframes (and so their queries) may use
 DESCRIPTOR_BYTES = {"orb": 32, "sift": 128}  # uint8 per corner
@@ -121,9 +122,9 @@ def sift(features: int = SIFT_FEATURES):
     OpenCV scales the normalised histogram by 512 and rounds it to integers of at most 255 either way, so uint8
     stores them exactly in a quarter of float32's bytes.
 
-    Precise upscaling: OpenCV's default doubling of the image puts every corner a quarter pixel off (up and
-    left), against COLMAP's corners of the same image and against the true position; with it they agree
-    (docs/experiments/2026-12-18_sift-keyframes.md), which is what lets keyframes take the map's points.
+    Precise upscaling: OpenCV's default doubling of the image puts every corner a quarter pixel down and right
+    of COLMAP's corners of the same image (OpenCV's documentation calls it a localization bias); with it they
+    agree (docs/experiments/2026-12-18_sift-keyframes.md), which is what lets keyframes take the map's points.
     """
     # by keyword: positionally, OpenCV's first overload would take CV_8U (0) for enable_precise_upscale
     return cv2.SIFT_create(nfeatures=features, nOctaveLayers=3, contrastThreshold=0.04,

@@ -51,8 +51,8 @@ EPIPOLAR_PX = 2.0  # at 640 px width: Sampson distance of a match under the two 
 REPROJECTION_PX = 2.0  # at 640 px width: a triangulated point must reproject this close in every view it uses
 MIN_ANGLE_DEG = 2.0  # rays meeting at less than this angle fix the depth too loosely
 MIN_VIEWS = 2  # the keyframe itself and at least one partner that agrees
-# a SIFT corner this close (px) to an SfM observation of its view is that observation: OpenCV's and COLMAP's
-# corners of one image, both from the upsampled octave, agree to a tenth of a pixel or differ by pixels
+# a SIFT corner this close (px) to an SfM observation of its view is that observation: a corner that OpenCV and
+# COLMAP both find in an image lies within a fraction of a pixel in both, the others pixels apart
 # (docs/experiments/2026-12-18_sift-keyframes.md)
 MAP_POINT_PX = 0.5
 
