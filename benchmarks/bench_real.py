@@ -11,6 +11,12 @@
 5. The raw test photos, as a user has them (``--raw``): sceneloc through the training map's lens (the model
    file's camera, ``--camera auto``) and as pinhole photos (``--camera none``: EXIF focal, else the training
    camera), and the SIFT baseline on the photos undistorted through the same map camera.
+6. With ``--corners orb sift-triangulated sift:1000 ...``: each model's keyframes rebuilt by the same network
+   from each variant's corners (the training views training used, written beside the model as
+   ``MODEL.<variant>.pt``), and the test images localized with them as in 4 and 5: the corners' effect with the
+   network held fixed. ``sift`` is what a map folder of SfM gets (SIFT corners, the map's points where a corner
+   sits on an SfM observation, triangulated elsewhere), ``sift-triangulated`` triangulates every corner, ``orb``
+   is what it got before (8 scales); ``:COUNT`` sets the corners per view (and the queries').
 
 SfM has no metric scale, so translation errors are given relative to the spread of the training cameras
 (the RMS distance of their centres to their mean); rotation errors are in degrees. Writes the result JSON
@@ -31,14 +37,19 @@ import pycolmap
 
 from sceneloc.benchmark.metrics import WRONG_R_DEG, frame_errors
 from sceneloc.benchmark.sift import SiftBaseline
+from sceneloc.files import write_payload
 from sceneloc.geometry import camera_center
 from sceneloc.localization.lens import MapCamera, camera_for_size
 from sceneloc.localization.localizer import Localizer
 from sceneloc.localization.trust import untrusted
 from sceneloc.mapping.build import map_images
 from sceneloc.mapping.map_folder import load_map, map_lenses
+from sceneloc.network.keyframes import MAX_KEYFRAMES
+from sceneloc.network.model import fuse_conv_bn
+from sceneloc.network.model_file import load_model, read_model_payload
 from sceneloc.scenes.sevenscenes import read_color
 from sceneloc.training.config import minutes_value
+from sceneloc.training.keyframes import build_keyframes
 from sceneloc.training.trainer import train
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # benchmarks/, for common.py, however the script is started
@@ -46,6 +57,7 @@ import common  # noqa: E402
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
 WRONG_T_REL = 0.05  # of the camera spread: Lund's three wrong poses of 2026-12-18 were 11-18% off
+RIGHT_T_REL = 0.01  # of the camera spread: a pose this close counts as right
 
 
 def _num(x: float) -> float | None:
@@ -81,6 +93,35 @@ def trusted_poses(results, keyframes_tried: bool) -> list[np.ndarray | None]:
                                                         keyframes_tried) else None for x in results]
 
 
+def corner_variant(text: str) -> tuple[str, int | None, bool]:
+    """``"sift"``, ``"orb:2000"``, ``"sift-triangulated:4000"`` -> (corner kind, corners per view or None for the
+    kind's default, whether SIFT corners on SfM observations take the map's points)."""
+    kind, _, count = text.partition(":")
+    if kind not in ("orb", "sift", "sift-triangulated") or (count and not count.isdigit()):
+        raise argparse.ArgumentTypeError(f"{text}: not orb, sift or sift-triangulated, with an optional :COUNT")
+    return kind.split("-")[0], int(count) if count else None, kind != "sift-triangulated"
+
+
+def with_corners(model: Path, map_dir: Path, variant: str, exclude: set[str]) -> tuple[Path, float, int]:
+    """``model`` with its keyframes rebuilt by its own network from the corners ``variant`` names
+    (:func:`corner_variant`), written to ``MODEL.<variant>.pt``: (that path, seconds to build them, keyframe
+    points)."""
+    kind, count, use_map_points = corner_variant(variant)
+    loaded = load_model(model)
+    t0 = time.perf_counter()
+    kf = build_keyframes(map_dir, fuse_conv_bn(loaded.net.encoder).eval(), loaded.K, MAX_KEYFRAMES, progress=False,
+                         use_depth=False, exclude=exclude, corner_kind=kind, corners_per_view=count,
+                         use_map_points=use_map_points)
+    secs = time.perf_counter() - t0
+    payload = read_model_payload(model)
+    payload["keyframes"] = kf.to_payload()
+    payload["meta"]["keyframes"] = {"count": len(kf), "points": int(kf.offsets[-1]), "seconds": round(secs, 1),
+                                    "lift": kf.lift, "corner_kind": kf.corner_kind}
+    out = model.with_suffix(f".{variant.replace(':', '_')}.pt")
+    write_payload(out, payload)
+    return out, secs, int(kf.offsets[-1])
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("images", help="folder of photos of one place")
@@ -91,8 +132,16 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--out", default="runs/bench_real")
     ap.add_argument("--raw", action="store_true", help="also localize the raw test photos (step 5)")
+    ap.add_argument("--corners", nargs="*", default=[], type=str, metavar="VARIANT",
+                    help="also localize with each model's keyframes rebuilt from these corners (step 6): orb, sift "
+                         "or sift-triangulated, each with an optional :COUNT")
     common.add_results_argument(ap)
     args = ap.parse_args()
+    for v in args.corners:  # a bad variant fails now, not after training
+        try:
+            corner_variant(v)
+        except argparse.ArgumentTypeError as e:
+            ap.error(str(e))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     names = sorted(p.name for p in Path(args.images).iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
@@ -123,15 +172,19 @@ def main() -> None:
         t_m, r_deg = frame_errors([x.cam_from_world for x in results], [ref[n] for n, _ in queries])
         return t_m / spread, r_deg
 
-    def score(poses: list[np.ndarray | None], results=None) -> dict:
+    def score(poses: list[np.ndarray | None], results=None, query_ms: list[float] | None = None) -> dict:
         t_m, r_deg = frame_errors(poses, [ref[n] for n, _ in queries])  # SfM units, not metres
         t_rel = t_m / spread
+        query_ms = [x.time_ms for x in results] if results is not None else query_ms
         out = {"localized": int(sum(p is not None for p in poses)), "test": len(queries),
+               "right": int(np.sum(t_rel <= RIGHT_T_REL)),
+               "query_ms_median": round(float(np.median(query_ms)), 1) if query_ms else None,
                "t_rel_per_image": t_rel.round(4).tolist(), "r_deg_per_image": r_deg.round(3).tolist(),
                "median_t_rel": float(np.median(t_rel)), "median_r_deg": float(np.median(r_deg)),
                # a confident wrong pose, in SfM units: more than 5% of the camera spread or 10 degrees off
                "wrong_ok": int(np.sum(np.isfinite(t_rel) & ((t_rel > WRONG_T_REL) | (r_deg > WRONG_R_DEG))))}
         if results is not None:  # what a trust rule can look at, per image
+            out["keyframes_ms_median"] = round(float(np.median([x.time_ms_keyframes for x in results])), 1)
             out["evidence_per_image"] = [{"status": x.status, "t_rel": _num(x_t), "r_deg": _num(x_r), "inliers": x.inliers, "points": x.points,
                                           "refinement": x.refinement, "keyframe_mode": x.keyframe_mode,
                                           "keyframe_inliers": x.keyframe_inliers, "reason": x.reason,
@@ -163,32 +216,49 @@ def main() -> None:
                 rows[key] = {**build, "intrinsics": sorted({x.intrinsics_source for x in results}),
                              **score(trusted_poses(results, loc.refine == "keyframes"), results)}
                 print(key, {k: v for k, v in rows[key].items() if k != "evidence_per_image"}, flush=True)
+        for kind in args.corners:  # the same network, keyframes of other corners
+            other, secs, points = with_corners(model, out / "map_train", kind,
+                                               set(build["excluded"]) | set(build["held_out"]))
+            kf_build = {"keyframes_s": round(secs, 1), "keyframe_points": points}
+            loc = Localizer(other, device="cpu", trust=False)
+            results = [loc.localize(im.path, K=im.K) for _, im in queries]
+            rows[f"{name}, {kind} keyframes"] = {**build, **kf_build, **score(trusted_poses(results, True), results)}
+            if args.raw:
+                loc = Localizer(other, device="cpu", lens="auto", trust=False)
+                results = [loc.localize(Path(args.images, n)) for n, _ in queries]
+                rows[f"{name}, {kind} keyframes, raw photos, through the map's lens"] = {
+                    **build, **kf_build, **score(trusted_poses(results, True), results)}
+            for key in [k for k in rows if k.startswith(f"{name}, {kind} keyframes")]:
+                print(key, {k: v for k, v in rows[key].items() if k != "evidence_per_image"}, flush=True)
     sift = SiftBaseline(out / "map_train")
-    poses = []
+    poses, times = [], []
     for _, im in queries:
         res = sift.localize(read_color(im.path), im.K)
         poses.append(res.cam_from_world if res.status == "ok" else None)
-    rows["sift"] = score(poses)
+        times.append(res.time_ms)
+    rows["sift"] = score(poses, query_ms=times)
     print("sift", rows["sift"], flush=True)
     if args.raw:  # the raw photos through the training map's camera, as sceneloc's --camera auto sees them
         lenses = [MapCamera.from_meta(d) for d in map_lenses(part)]
-        poses = []
+        poses, times = [], []
         for n, _ in queries:
+            t = time.perf_counter()
             rgb = read_color(Path(args.images, n))
             cam = camera_for_size(lenses, rgb.shape[1], rgb.shape[0])
             res = sift.localize(cam.undistort(rgb), cam.K) if cam is not None else None
             poses.append(res.cam_from_world if res is not None and res.status == "ok" else None)
-        rows["sift, raw photos, through the map's lens"] = score(poses)
+            times.append(1000 * (time.perf_counter() - t))  # reading and undistorting too, as sceneloc's time_ms
+        rows["sift, raw photos, through the map's lens"] = score(poses, query_ms=times)
         print("sift raw", rows["sift, raw photos, through the map's lens"], flush=True)
     path = common.write_results(common.results_path("bench_real", args.results), {
         "images": args.images, "train": train_names, "test": [n for n, _ in queries], "minutes": args.minutes,
         "map_s": round(map_s, 1),
         "threads": args.threads, "camera_spread": spread, "alignment_rms_rel": alignment_rms / spread, "rows": rows})
-    lines = ["| method | localized | median t (% of camera spread) | median r (deg) | wrong ok | build s |",
-             "|---|---|---|---|---|---|"]
+    lines = ["| method | localized | right (1%) | median t (% of camera spread) | median r (deg) | wrong ok | "
+             "query ms | build s |", "|---|---|---|---|---|---|---|---|"]
     for k, v in rows.items():
-        lines.append(f"| {k} | {v['localized']}/{v['test']} | {100 * v['median_t_rel']:.2f} | {v['median_r_deg']:.2f} "
-                     f"| {v['wrong_ok']} | {v.get('build_s', '')} |")
+        lines.append(f"| {k} | {v['localized']}/{v['test']} | {v['right']} | {100 * v['median_t_rel']:.2f} "
+                     f"| {v['median_r_deg']:.2f} | {v['wrong_ok']} | {v['query_ms_median']} | {v.get('build_s', '')} |")
     (out / "bench_real.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
     print(f"result: {path}")
