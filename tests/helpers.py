@@ -57,3 +57,27 @@ def train_small_model(scene_root: Path, path: Path, iterations: int = 1200, seed
     meta = {"arch": arch, "train_size": [scene.width, scene.height], "K": scene.K.tolist(), "scene": str(scene_root)}
     save_model(path, net.eval(), meta)
     return path
+
+
+def replace_line(path: Path, lineno: int, text: str) -> None:
+    """Line ``lineno`` (1-based) of a text file replaced by ``text``: a malformed file for reader tests."""
+    lines = path.read_text().splitlines()
+    lines[lineno - 1] = text
+    path.write_text("\n".join(lines) + "\n")
+
+
+def load_error(scene_root: Path, tmp_path: Path, edit) -> str:
+    """The one-line InputError of loading a copy of ``scene_root`` after ``edit(copy)``."""
+    import shutil
+
+    import pytest
+
+    from sceneloc.errors import InputError
+    from sceneloc.scenes.detect import load_scene
+
+    root = tmp_path / "s"
+    shutil.copytree(scene_root, root)
+    edit(root)
+    with pytest.raises(InputError) as e:
+        load_scene(root)
+    return str(e.value)

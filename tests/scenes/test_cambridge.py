@@ -7,8 +7,8 @@ import shutil
 import cv2
 import numpy as np
 import pytest
+from helpers import load_error, replace_line
 
-from sceneloc.errors import InputError
 from sceneloc.geometry import camera_center, matrix_from_quat_wxyz
 from sceneloc.scenes.cambridge import CameraParams, distort_image, load_cambridge, undistort_image, write_cambridge
 from sceneloc.scenes.detect import load_scene, scene_layout
@@ -111,26 +111,16 @@ def test_outlier_positions_are_skipped(cambridge, tmp_path):
 
 @pytest.mark.parametrize("edit, needle", [
     (lambda r: (r / "reconstruction.nvm").unlink(), "reconstruction.nvm: missing"),
-    (lambda r: _replace(r / "dataset_test.txt", 5, "seq3/frame00002.png 1 2 x 1 0 0 0"), "dataset_test.txt:5: a pose value"),
-    (lambda r: _replace(r / "dataset_test.txt", 4, "seq3/frame00001.png 1 2 3"), "dataset_test.txt:4: expected"),
-    (lambda r: _replace(r / "dataset_test.txt", 4, "seq3/frame00001.png 1 2 3 2 0 0 0"), "dataset_test.txt:4: quaternion"),
+    (lambda r: replace_line(r / "dataset_test.txt", 5, "seq3/frame00002.png 1 2 x 1 0 0 0"), "dataset_test.txt:5: a pose value"),
+    (lambda r: replace_line(r / "dataset_test.txt", 4, "seq3/frame00001.png 1 2 3"), "dataset_test.txt:4: expected"),
+    (lambda r: replace_line(r / "dataset_test.txt", 4, "seq3/frame00001.png 1 2 3 2 0 0 0"), "dataset_test.txt:4: quaternion"),
     (lambda r: (r / "seq3" / "frame00003.png").unlink(), "dataset_test.txt:6: image seq3/frame00003.png does not exist"),
-    (lambda r: _replace(r / "reconstruction.nvm", 4, "seq1/frame00001.jpg -5 1 0 0 0 1 2 3 0 0"), "reconstruction.nvm:4: focal"),
-    (lambda r: _replace(r / "reconstruction.nvm", 1, "PLY"), "reconstruction.nvm:1: not a VisualSFM"),
+    (lambda r: replace_line(r / "reconstruction.nvm", 4, "seq1/frame00001.jpg -5 1 0 0 0 1 2 3 0 0"), "reconstruction.nvm:4: focal"),
+    (lambda r: replace_line(r / "reconstruction.nvm", 1, "PLY"), "reconstruction.nvm:1: not a VisualSFM"),
 ])
 def test_malformed_files_name_file_and_line(cambridge, tmp_path, edit, needle):
-    root = tmp_path / "s"
-    shutil.copytree(cambridge, root)
-    edit(root)
-    with pytest.raises(InputError) as e:
-        load_scene(root)
-    assert needle in str(e.value) and "\n" not in str(e.value)
-
-
-def _replace(path, lineno: int, text: str) -> None:
-    lines = path.read_text().splitlines()
-    lines[lineno - 1] = text
-    path.write_text("\n".join(lines) + "\n")
+    message = load_error(cambridge, tmp_path, edit)
+    assert needle in message and "\n" not in message
 
 
 @pytest.mark.slow

@@ -5,8 +5,8 @@ import shutil
 
 import numpy as np
 import pytest
+from helpers import load_error, replace_line
 
-from sceneloc.errors import InputError
 from sceneloc.geometry import backproject_depth
 from sceneloc.scenes.detect import list_scenes, load_scene, scene_layout
 from sceneloc.scenes.sevenscenes import load_scene as load_7scenes
@@ -59,23 +59,13 @@ def test_lost_frames_are_skipped_and_a_dataset_root_lists_rooms(twelve, tmp_path
 
 @pytest.mark.parametrize("edit, needle", [
     (lambda r: (r / "split.txt").unlink(), "split.txt: missing"),
-    (lambda r: _replace(r / "split.txt", 2, "sequence1 frames=60"), "split.txt:2: expected"),
-    (lambda r: _replace(r / "split.txt", 1, "sequence0 [frames=31]  [start=0 ; end=29]"), "split.txt:1: frames=31"),
-    (lambda r: _replace(r / "info.txt", 8, "m_calibrationColorIntrinsic = 1 0 0"), "info.txt:8: m_calibrationColorIntrinsic must hold 16"),
-    (lambda r: _replace(r / "info.txt", 3, "m_colorWidth = wide"), "info.txt:3: m_colorWidth is not numeric"),
-    (lambda r: _replace(r / "info.txt", 3, "m_colorWidth = 640"), "image is 160x120, info.txt says 640x120"),
+    (lambda r: replace_line(r / "split.txt", 2, "sequence1 frames=60"), "split.txt:2: expected"),
+    (lambda r: replace_line(r / "split.txt", 1, "sequence0 [frames=31]  [start=0 ; end=29]"), "split.txt:1: frames=31"),
+    (lambda r: replace_line(r / "info.txt", 8, "m_calibrationColorIntrinsic = 1 0 0"), "info.txt:8: m_calibrationColorIntrinsic must hold 16"),
+    (lambda r: replace_line(r / "info.txt", 3, "m_colorWidth = wide"), "info.txt:3: m_colorWidth is not numeric"),
+    (lambda r: replace_line(r / "info.txt", 3, "m_colorWidth = 640"), "image is 160x120, info.txt says 640x120"),
     (lambda r: (r / "data" / "frame-000003.pose.txt").unlink(), "frame-000003.color.jpg: frame has no pose"),
 ])
 def test_malformed_files_name_file_and_line(twelve, tmp_path, edit, needle):
-    root = tmp_path / "s"
-    shutil.copytree(twelve, root)
-    edit(root)
-    with pytest.raises(InputError) as e:
-        load_scene(root)
-    assert needle in str(e.value) and "\n" not in str(e.value)
-
-
-def _replace(path, lineno: int, text: str) -> None:
-    lines = path.read_text().splitlines()
-    lines[lineno - 1] = text
-    path.write_text("\n".join(lines) + "\n")
+    message = load_error(twelve, tmp_path, edit)
+    assert needle in message and "\n" not in message
