@@ -58,10 +58,13 @@ class TrainingSet:
             vi = np.clip(uv[:, 1].astype(int), 0, H - 1)
             d = self.depth_mm[frame, vi, ui].astype(np.float32) / 1000.0
             ok = d > 0
-            Kinv = np.linalg.inv(self.Ks[frame[ok]])
-            X = np.einsum("nij,nj->ni", Kinv, np.concatenate([uv[ok], np.ones((ok.sum(), 1))], 1)) * d[ok, None]
-            T = self.cam_from_world[frame[ok]]
-            target[ok] = np.einsum("nji,nj->ni", T[:, :3, :3], X - T[:, :3, 3])
+            # world = d R^T K^-1 (u, v, 1) + centre, with R^T K^-1 once per view: a buffer holds about a million
+            # cells, and inverting and gathering their 4x4 poses one by one took 5-6 s of a 2-minute build
+            R, f = self.cam_from_world[:, :3, :3], frame[ok]
+            M = np.take(np.einsum("nji,njk->nik", R, np.linalg.inv(self.Ks)).astype(np.float32), f, axis=0)
+            centre = np.take(-np.einsum("nji,nj->ni", R, self.cam_from_world[:, :3, 3]).astype(np.float32), f, axis=0)
+            u, v = uv[ok, 0:1].astype(np.float32), uv[ok, 1:2].astype(np.float32)
+            target[ok] = (M[:, :, 0] * u + M[:, :, 1] * v + M[:, :, 2]) * d[ok, None] + centre
             depth[ok] = d[ok]
         elif self.supervision == "sfm":
             _, h, w = self.sparse_id.shape
@@ -69,8 +72,8 @@ class TrainingSet:
             vi = np.clip((uv[:, 1] / SPARSE_CELL).astype(int), 0, h - 1)
             target[:] = self.sparse_xyz[frame, vi, ui]
             ok = np.isfinite(target[:, 0])
-            T = self.cam_from_world[frame[ok]]
-            depth[ok] = np.einsum("nj,nj->n", T[:, 2, :3], target[ok]) + T[:, 2, 3]
+            z_row = np.take(self.cam_from_world[:, 2, :], frame[ok], axis=0)  # only the row that gives camera depth
+            depth[ok] = np.einsum("nj,nj->n", z_row[:, :3], target[ok]) + z_row[:, 3]
         return target, depth
 
     def track_views(self, frame: np.ndarray, uv: np.ndarray, rng: np.random.Generator):

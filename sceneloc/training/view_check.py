@@ -52,12 +52,14 @@ class ViewCheck:
 
 
 def pair_agreement(uv_i: np.ndarray, uv_j: np.ndarray, K_i: np.ndarray, K_j: np.ndarray, cam_from_world_i: np.ndarray,
-                   cam_from_world_j: np.ndarray, width: int, depth_i: np.ndarray | None = None,
-                   depth_j: np.ndarray | None = None) -> tuple[float, int]:
+                   cam_from_world_j: np.ndarray, width: int, lifted_i: tuple[np.ndarray, np.ndarray] | None = None,
+                   lifted_j: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[float, int]:
     """(agreement, matches) of matched pixels ``uv_i`` <-> ``uv_j`` of two views with the given poses.
 
     ``matches`` = those that fit OpenCV's RANSAC fundamental matrix; agreement = the share of them that also fit
-    the given poses (NaN where fewer than :data:`MIN_MATCHES` fit any geometry)."""
+    the given poses (NaN where fewer than :data:`MIN_MATCHES` fit any geometry). With depth maps, ``lifted_i`` and
+    ``lifted_j`` are the matched pixels' world points and whether each is usable (``keyframes.lift``); without,
+    the poses' epipolar geometry decides."""
     s = width / 640.0
     if len(uv_i) < 8:
         return float("nan"), 0
@@ -68,11 +70,10 @@ def pair_agreement(uv_i: np.ndarray, uv_j: np.ndarray, K_i: np.ndarray, K_j: np.
     if keep.sum() < MIN_MATCHES:
         return float("nan"), int(keep.sum())
     a, b = uv_i[keep].astype(np.float64), uv_j[keep].astype(np.float64)
-    if depth_i is not None and depth_j is not None:
+    if lifted_i is not None and lifted_j is not None:
+        lifted_i, lifted_j = tuple(x[keep] for x in lifted_i), tuple(x[keep] for x in lifted_j)
         agree, usable = np.zeros(len(a), bool), np.zeros(len(a), bool)
-        for src, dst, Ks, Kd, Ts, Td, depth in ((a, b, K_i, K_j, cam_from_world_i, cam_from_world_j, depth_i),
-                                                (b, a, K_j, K_i, cam_from_world_j, cam_from_world_i, depth_j)):
-            xyz, ok = lift(src, depth, Ks, invert_rigid(Ts))
+        for src, dst, Kd, Td, (xyz, ok) in ((a, b, K_j, cam_from_world_j, lifted_i), (b, a, K_i, cam_from_world_i, lifted_j)):
             cam = xyz @ Td[:3, :3].T + Td[:3, 3]
             front = ok & (cam[:, 2] > 1e-6)
             proj = (cam[front] @ Kd.T)
@@ -101,7 +102,12 @@ def check_views(ts: TrainingSet, progress: bool = True, threads: int = 2) -> Vie
     width = ts.images[0].shape[1]
 
     def features(i):
-        return detect(ts.images[i], det)
+        uv, des = detect(ts.images[i], det)
+        if not use_depth:
+            return uv, des, None
+        # each corner lifted once here, not once per pair it is matched in (4 pairs a view)
+        xyz, ok = lift(uv, ts.depth_mm[i].astype(np.float32) / 1000.0, ts.Ks[i], invert_rigid(ts.cam_from_world[i]))
+        return uv, des, (xyz, ok)
 
     with ThreadPoolExecutor(threads) as pool:  # OpenCV releases the GIL
         feats = list(tqdm(pool.map(features, range(n)), total=n, desc="train: checking poses (corners)", unit="view",
@@ -115,17 +121,18 @@ def check_views(ts: TrainingSet, progress: bool = True, threads: int = 2) -> Vie
 
     def judge(pair):
         i, j = pair
-        (uv_i, des_i), (uv_j, des_j) = feats[i], feats[j]
+        (uv_i, des_i, lifted_i), (uv_j, des_j, lifted_j) = feats[i], feats[j]
         if len(des_i) < 2 or len(des_j) < 2:
             return pair, float("nan")
         good = [m[0] for m in matcher.knnMatch(des_i, des_j, k=2) if len(m) == 2 and m[0].distance < RATIO * m[1].distance]
         if len(good) < MIN_MATCHES:
             return pair, float("nan")
-        a = np.float32([uv_i[m.queryIdx] for m in good])
-        b = np.float32([uv_j[m.trainIdx] for m in good])
-        depth = (lambda k: ts.depth_mm[k].astype(np.float32) / 1000.0) if use_depth else (lambda k: None)
-        agreement, _ = pair_agreement(a, b, ts.Ks[i], ts.Ks[j], ts.cam_from_world[i], ts.cam_from_world[j], width,
-                                      depth(i), depth(j))
+        qi = np.array([m.queryIdx for m in good])
+        ti = np.array([m.trainIdx for m in good])
+        agreement, _ = pair_agreement(
+            uv_i[qi].astype(np.float32), uv_j[ti].astype(np.float32), ts.Ks[i], ts.Ks[j], ts.cam_from_world[i],
+            ts.cam_from_world[j], width, lifted_i=(lifted_i[0][qi], lifted_i[1][qi]) if use_depth else None,
+            lifted_j=(lifted_j[0][ti], lifted_j[1][ti]) if use_depth else None)
         return pair, agreement
 
     with ThreadPoolExecutor(threads) as pool:

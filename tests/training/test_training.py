@@ -131,6 +131,13 @@ def test_buffer_cells_carry_their_source_pixels(tiny_scene):
     ok = np.isfinite(buf.target[:n_cells, 0])
     assert ok.mean() > 0.9
     assert np.abs(X[v, u][ok] - buf.target[:n_cells][ok]).max() < 0.01
+    # every cell, the augmented ones off the grid too: its target lies on its own pixel's ray, at its depth
+    ok = np.isfinite(buf.target[:, 0])
+    T = ts.cam_from_world[buf.frame[ok]]
+    cam = np.einsum("nij,nj->ni", T[:, :3, :3], buf.target[ok]) + T[:, :3, 3]
+    px = np.einsum("nij,nj->ni", ts.Ks[buf.frame[ok]], cam)
+    assert np.abs(px[:, :2] / px[:, 2:] - buf.uv[ok]).max() < 1e-3
+    assert np.abs(cam[:, 2] - buf.depth[ok]).max() < 1e-4
 
 
 def test_buffer_time_cap_keeps_views_from_the_whole_scene(tiny_scene):
