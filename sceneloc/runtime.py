@@ -22,6 +22,23 @@ if TYPE_CHECKING:
     import torch
 
 
+def numpy_without_hugepages() -> bool:
+    """Stop numpy from asking for transparent huge pages for its large arrays (process-wide); False where the
+    user set ``NUMPY_MADVISE_HUGEPAGE`` (their choice stands) or this numpy has no switch.
+
+    On the 2-core VM behind our figures, a fresh 2 MB huge page cost tens of milliseconds to fault in: a 1.3M-cell
+    buffer's targets took 3.5 s instead of 0.2, and a 1.5-minute build made 8214 steps instead of 5682, 7/8
+    held-out views right with the network alone instead of 5/8 (docs/experiments/2026-12-18_numpy-hugepages.md).
+    """
+    if os.environ.get("NUMPY_MADVISE_HUGEPAGE"):
+        return False
+    switch = getattr(getattr(getattr(np, "_core", None), "multiarray", None), "_set_madvise_hugepage", None)
+    if switch is None:
+        return False
+    switch(False)
+    return True
+
+
 def cpu_threads() -> int:
     """CPU cores this process may run on (its affinity, not the machine's count), at least 1."""
     try:

@@ -103,3 +103,16 @@ def test_import_sceneloc_does_not_import_torch():
     code = "import sys, sceneloc; sceneloc.__version__; print('torch' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "False"
+
+
+def test_numpy_huge_pages_off_unless_the_user_chose(monkeypatch):
+    import numpy as np
+
+    from sceneloc.runtime import numpy_without_hugepages
+
+    monkeypatch.setenv("NUMPY_MADVISE_HUGEPAGE", "1")
+    assert numpy_without_hugepages() is False  # the user's setting stands
+    monkeypatch.delenv("NUMPY_MADVISE_HUGEPAGE")
+    calls = []
+    monkeypatch.setattr(np._core.multiarray, "_set_madvise_hugepage", lambda on: calls.append(on) or True)
+    assert numpy_without_hugepages() is True and calls == [False]

@@ -12,6 +12,7 @@ import traceback
 from sceneloc.cli import benchmark, export, info, localize, map, serve, synth, train, train_all
 from sceneloc.cli.common import Parser
 from sceneloc.errors import InputError
+from sceneloc.runtime import numpy_without_hugepages
 
 COMMANDS = (synth, info, map, train, train_all, localize, serve, export, benchmark)  # in the order --help lists them
 
@@ -33,6 +34,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.command is None:
         parser.print_help()
         return 2
+    numpy_without_hugepages()  # every stage's large arrays (see its docstring)
     try:
         return int(args.func(args) or 0)
     except InputError as e:

@@ -5,7 +5,7 @@ Each cycle ends with a finished model (the schedule of every phase ends within i
 SGDR), which localizes the held-out views as a query would, with the keyframes and with the network alone.
 Training stops when every held-out view is well within the accuracy buckets, when a cycle did not improve on
 the one before (a plateau), or at the cap; the model is the last cycle's, and its file says why it stopped.
-Cycle budgets double the time so far (2, 2, 4 ... minutes), so a scene that needs more gets it at no more
+Cycle budgets double the time so far (1.5, 1.5, 3 ... minutes), so a scene that needs more gets it at no more
 than twice the time it needed. Where the figures behind these defaults are: docs/experiments/2026-12-18_build-to-accuracy.md.
 """
 from __future__ import annotations

@@ -58,7 +58,9 @@ def build_buffer(encoder: torch.nn.Module, ts: TrainingSet, device: torch.device
     encoder = fuse_conv_bn(encoder)  # a frozen copy with BatchNorm folded into the convolutions (faster)
     H, W = ts.images[0].shape
     cells = output_pixel_centers(H, W).reshape(-1, 2)
-    feats, frames, uvs = [], [], []
+    # written in place: torch.cat of about a thousand per-view chunks (1.3M x 256 bf16) took 6-7 s on 2 cores
+    store, count = None, 0
+    frames, uvs = [], []
     bar = tqdm(total=passes * len(ts.images), desc="train: feature buffer", unit="view", disable=not progress)
     t0 = time.monotonic()
     order = [(p, int(i)) for p in range(passes) for i in rng.permutation(len(ts.images))]
@@ -76,14 +78,18 @@ def build_buffer(encoder: torch.nn.Module, ts: TrainingSet, device: torch.device
             f = encoder(x)[0, :, : H // OUTPUT_STRIDE, : W // OUTPUT_STRIDE]  # sizes not divisible by 8
         uv = map_points(A, cells)
         inside = (uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H)
-        feats.append(f.reshape(f.shape[0], -1).T[torch.from_numpy(inside).to(device)].to(torch.bfloat16).cpu())
+        f = f.reshape(f.shape[0], -1).T[torch.from_numpy(inside).to(device)].to(torch.bfloat16).cpu()
+        if store is None:  # untouched pages cost nothing: a time-capped buffer only fills its start
+            store = torch.empty((len(order) * len(cells), f.shape[1]), dtype=torch.bfloat16)
+        store[count:count + len(f)] = f
+        count += len(f)
         frames.append(np.full(int(inside.sum()), i, np.int64))
         uvs.append(uv[inside])
         bar.update()
     bar.close()
     frame, uv = np.concatenate(frames), np.concatenate(uvs)
     target, depth = ts.targets_at(frame, uv)
-    return FeatureBuffer(torch.cat(feats), frame, uv, target, depth)
+    return FeatureBuffer(store[:count], frame, uv, target, depth)
 
 
 def head_flat(head: Head, x_nc: torch.Tensor) -> torch.Tensor:

@@ -23,15 +23,17 @@ def option(default, help: str, type=None, choices=None):
 
 @dataclass
 class TrainConfig:
-    # auto: 1.6 minutes on the default room, 100% within 5cm/5deg (docs/experiments/2026-12-18_build-to-accuracy.md)
-    minutes: float | str | None = option("auto", "time budget in minutes, or auto: train in cycles (2, 2, 4 ... "
+    # auto: one 1.5-minute cycle on the default room, 106 s for the whole build (docs/experiments/2026-12-18_numpy-hugepages.md)
+    minutes: float | str | None = option("auto", "time budget in minutes, or auto: train in cycles (1.5, 1.5, 3 ... "
                                          "minutes) until a few held-out training views stop improving, at most "
                                          "--max-minutes (auto unless --iterations is given)", minutes_value)
     iterations: int | None = option(None, "iteration budget (with --minutes N: whichever ends first)", int)
     max_minutes: float = option(10.0, "with --minutes auto: the most training minutes")
-    # 2: a network of 1 minute disagreed with its own keyframes on 6% of the default room's test frames, and a
-    # second 1-minute cycle (a warm restart) left it worse than one 2-minute build (docs/experiments/2026-12-18_build-to-accuracy.md)
-    first_minutes: float = option(2.0, "with --minutes auto: the first cycle's minutes")
+    # 1.5: a network of 1 minute disagreed with its own keyframes on 6% of the default room's test frames, and a
+    # second 1-minute cycle (a warm restart) left it worse than one 2-minute build (docs/experiments/2026-12-18_build-to-accuracy.md);
+    # without the bookkeeping that 2-minute cycle spent outside training, 1.5 minutes train more steps than it
+    # did (docs/experiments/2026-12-18_numpy-hugepages.md)
+    first_minutes: float = option(1.5, "with --minutes auto: the first cycle's minutes")
     validation_views: int = option(8, "with --minutes auto: training views held out to decide when to stop (at "
                                    "most one in 12; none in scenes of fewer than 12 views, which train one cycle)")
     check_views: bool = option(True, "before training, leave out views whose poses disagree with their "

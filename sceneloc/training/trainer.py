@@ -31,7 +31,7 @@ from sceneloc.network.encoders import ENCODERS, FROM_PRETRAINED, FROZEN, fit_bat
 from sceneloc.network.keyframes import Keyframes
 from sceneloc.network.model import OUTPUT_STRIDE, SceneCoordNet, arch_kwargs, encoder_arch, fuse_conv_bn, normalise_gray
 from sceneloc.network.model_file import save_model
-from sceneloc.runtime import autocast, cpu_has_fast_bf16, pick_device
+from sceneloc.runtime import autocast, cpu_has_fast_bf16, numpy_without_hugepages, pick_device
 from sceneloc.training.auto import Validation, cycle_minutes, stop_reason, threshold_t, validate, validation_views
 from sceneloc.training.batches import make_batch
 from sceneloc.training.buffer import build_buffer, head_flat
@@ -94,6 +94,7 @@ def train(scene: str | Path, model_path: str | Path, minutes: float | str | None
     ``checkpoint_minutes`` next to the model (and on Ctrl-C); ``resume=True`` continues from it.
     """
     threads_before = torch.get_num_threads()
+    numpy_without_hugepages()  # the buffer's arrays: up to 5x faster to fill (see its docstring)
     try:
         return _train(scene, model_path, minutes, iterations, supervision, device, resume, seed, progress, **options)
     finally:  # ``threads`` is for this training only: the caller's queries afterwards get their own setting
