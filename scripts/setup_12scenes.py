@@ -6,8 +6,8 @@
 
 Each archive ``<building>.zip`` holds ``<building>/<room>/`` folders (``info.txt``, ``split.txt``, ``data/``),
 on some mirrors as inner ``<room>.zip`` archives. Rooms are renamed ``<building>_<room>`` (as DSAC* names them:
-``apt2/living`` and ``apt1/living`` would clash). Downloading, resuming and verification are those of
-``setup_7scenes.py``; every room is unpacked into a temporary folder, checked (info.txt holds the
+``apt2/living`` and ``apt1/living`` would clash). Downloading, resuming, verification and the command line are
+those of ``setup_7scenes.py``; every room is unpacked into a temporary folder, checked (info.txt holds the
 intrinsics, split.txt parses, the data folder has frames) and renamed into place; a building counts as set
 up once all its rooms are. Licence and terms: https://graphics.stanford.edu/projects/reloc/
 
@@ -15,7 +15,7 @@ Exit codes: 0 done, 2 bad arguments or a file that fails verification, 1 network
 """
 from __future__ import annotations
 
-import argparse
+import functools
 import json
 import os
 import re
@@ -26,13 +26,12 @@ import zipfile
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from setup_7scenes import (  # noqa: E402 - the sibling script holds the shared download and checks
-    NetworkError,
+from setup_7scenes import (  # noqa: E402 - the sibling script holds the shared download, checks, loop and CLI
+    Dataset,
     SetupError,
     _check_zip,
-    download,
-    read_checksums,
-    verify_digest,
+    run_cli,
+    setup_archives,
 )
 
 BASE_URL = "http://graphics.stanford.edu/projects/reloc/data"
@@ -108,68 +107,38 @@ def unpack_building(archive: Path, dest: Path, building: str) -> list[Path]:
         shutil.rmtree(tmp, ignore_errors=True)
 
 
-def setup(dest: Path, buildings: list[str], base_url: str = BASE_URL, checksums: dict[str, str] | None = None,
-          keep_zips: bool = False, retries: int = 5, retry_wait_s: float = 3.0, timeout: float = 60.0,
-          progress: bool = True) -> list[Path]:
-    dest = Path(dest)
-    dest.mkdir(parents=True, exist_ok=True)
-    done = []
-    for building in buildings:
-        m = marker(dest, building)
-        if m.exists():
-            rooms = [dest / r for r in json.loads(m.read_text())["rooms"]]
-            if all(r.is_dir() for r in rooms):
-                print(f"{building}: already set up ({', '.join(r.name for r in rooms)})")
-                done += rooms
-                continue
-        archive = dest / ".downloads" / f"{building}.zip"
-        download(f"{base_url.rstrip('/')}/{building}.zip", archive, retries=retries, retry_wait_s=retry_wait_s,
-                 timeout=timeout, progress=progress)
-        expected = (checksums or {}).get(archive.name)
-        if expected:
-            verify_digest(archive, expected)
-        rooms = unpack_building(archive, dest, building)
-        m.write_text(json.dumps({"rooms": [r.name for r in rooms]}) + "\n")
-        if not keep_zips:
-            archive.unlink()
-        print(f"{building}: ready ({', '.join(r.name for r in rooms)})")
-        done += rooms
-    return done
+def rooms_already_set_up(dest: Path, building: str) -> list[Path] | None:
+    """The building's rooms when its marker lists them and they all exist, else None (set it up again)."""
+    m = marker(dest, building)
+    if m.exists():
+        rooms = [dest / r for r in json.loads(m.read_text())["rooms"]]
+        if all(r.is_dir() for r in rooms):
+            return rooms
+    return None
+
+
+def unpack_and_mark(archive: Path, dest: Path, building: str) -> list[Path]:
+    """:func:`unpack_building`, then the marker naming its rooms (written before the archive is deleted)."""
+    rooms = unpack_building(archive, dest, building)
+    marker(dest, building).write_text(json.dumps({"rooms": [r.name for r in rooms]}) + "\n")
+    return rooms
+
+
+def room_names(rooms: list[Path]) -> str:
+    return f"({', '.join(r.name for r in rooms)})"
+
+
+TWELVE_SCENES = Dataset(
+    prog="setup_12scenes", doc=__doc__, names=BUILDINGS, base_url=BASE_URL, unpack=unpack_and_mark,
+    already=rooms_already_set_up, where=room_names, option="--buildings", option_help="comma-separated archive names",
+    none_given="none given", not_a_name="is not an archive name",
+    dest_help="dataset root to create (room folders go inside)", base_url_help="folder URL holding <building>.zip",
+    checksums_help="file of '<sha256 or md5>  <building>.zip' lines")
+setup = functools.partial(setup_archives, TWELVE_SCENES)  # setup(dest, buildings, base_url, checksums, ...)
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("dest", help="dataset root to create (room folders go inside)")
-    p.add_argument("--buildings", default=",".join(BUILDINGS), help="comma-separated archive names")
-    p.add_argument("--base-url", default=BASE_URL, help="folder URL holding <building>.zip")
-    p.add_argument("--checksums", default=None, help="file of '<sha256 or md5>  <building>.zip' lines")
-    p.add_argument("--keep-zips", action="store_true", help="keep the downloaded archives after unpacking")
-    p.add_argument("--retries", type=int, default=5, help="retries per archive after a failed transfer")
-    p.add_argument("--retry-wait", type=float, default=3.0, help="seconds before the first retry (grows linearly)")
-    p.add_argument("--timeout", type=float, default=60.0, help="seconds without data before a transfer is retried")
-    p.add_argument("--quiet", action="store_true", help="no progress bars")
-    args = p.parse_args(argv)
-    buildings = [s.strip() for s in args.buildings.split(",") if s.strip()]
-    try:
-        if not buildings:
-            raise SetupError("--buildings: none given")
-        for b in buildings:
-            if not re.fullmatch(r"[A-Za-z0-9_-]+", b):
-                raise SetupError(f"--buildings: {b!r} is not an archive name")
-        checksums = read_checksums(Path(args.checksums)) if args.checksums else None
-        setup(Path(args.dest), buildings, args.base_url, checksums, args.keep_zips, args.retries, args.retry_wait,
-              args.timeout, progress=not args.quiet)
-    except SetupError as e:
-        print(f"setup_12scenes: error: {e}", file=sys.stderr)
-        return 2
-    except NetworkError as e:
-        print(f"setup_12scenes: error: {e}", file=sys.stderr)
-        return 1
-    except KeyboardInterrupt:
-        print("setup_12scenes: interrupted (run again to resume)", file=sys.stderr)
-        return 130
-    return 0
+    return run_cli(TWELVE_SCENES, argv)
 
 
 if __name__ == "__main__":

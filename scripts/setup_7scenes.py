@@ -12,12 +12,16 @@ its digest. Unpacking goes into a temporary folder renamed at the end, so DEST/<
 absent; a scene already set up is skipped. The 7-Scenes licence (research use) is on the project page:
 https://www.microsoft.com/en-us/research/project/rgb-d-dataset-7-scenes/
 
+The download, the checks, the loop over archives and the command line below are shared with
+``setup_cambridge.py`` and ``setup_12scenes.py`` (:class:`Dataset`, :func:`setup_archives`, :func:`run_cli`).
+
 Exit codes: 0 done, 2 bad arguments or a file that fails verification, 1 network failure after retries.
 Only the standard library (and tqdm, when present, for progress bars).
 """
 from __future__ import annotations
 
 import argparse
+import functools
 import hashlib
 import http.client
 import json
@@ -30,7 +34,9 @@ import time
 import urllib.error
 import urllib.request
 import zipfile
+from collections.abc import Callable
 from pathlib import Path
+from typing import NamedTuple
 
 DEFAULT_BASE_URL = "https://download.microsoft.com/download/2/8/5/28564B23-0828-408F-8631-23B1EFF1DAC8"
 SCENES = ("chess", "fire", "heads", "office", "pumpkin", "redkitchen", "stairs")
@@ -241,66 +247,125 @@ def unpack_scene(archive: Path, root: Path, scene: str) -> Path:
     return target
 
 
-def setup(dest: Path, scenes: list[str], base_url: str = DEFAULT_BASE_URL, checksums: dict[str, str] | None = None,
-          keep_zips: bool = False, retries: int = 5, retry_wait_s: float = 3.0, timeout: float = 60.0,
-          progress: bool = True) -> list[Path]:
-    """Download, verify and unpack each scene; returns the scene folders."""
+# --- the loop and command line every setup script shares --------------------------------------------
+
+def archive_url(base_url: str, name: str) -> str:
+    """``<base_url>/<name>.zip``: a folder URL holding one archive per name."""
+    return f"{base_url.rstrip('/')}/{name}.zip"
+
+
+def marked_scene(dest: Path, name: str) -> list[Path] | None:
+    """``[dest/<name>]`` when that folder holds the marker :func:`unpack_scene` writes last, else None."""
+    target = dest / name
+    return [target] if (target / MARKER).exists() else None
+
+
+def in_folder(folders: list[Path]) -> str:
+    return f"in {folders[0]}"
+
+
+class Dataset(NamedTuple):
+    """What one setup script adds to the shared loop (:func:`setup_archives`) and command line (:func:`run_cli`).
+
+    The archives are ``<name>.zip``, one per scene (or per building); the strings are the command line's help
+    and its error messages, the defaults those of a dataset of scenes. A NamedTuple, not a dataclass: the tests
+    load these scripts by file path, outside ``sys.modules``, where ``@dataclass`` fails on Python 3.11.
+    """
+
+    prog: str  # the prefix of error lines: "setup_7scenes"
+    doc: str  # the script's docstring: its first paragraph is the --help description
+    names: tuple[str, ...]  # every archive: the default of ``option``
+    base_url: str
+    unpack: Callable[[Path, Path, str], list[Path]]  # (archive, dest, name) -> the folders made, checked
+    url: Callable[[str, str], str] = archive_url  # (base_url, name) -> the archive's URL
+    already: Callable[[Path, str], list[Path] | None] = marked_scene  # (dest, name) -> its folders if set up
+    where: Callable[[list[Path]], str] = in_folder  # the folders, as messages name them
+    option: str = "--scenes"
+    option_help: str = "comma-separated scene names"
+    none_given: str = "no scene given"
+    not_a_name: str = "is not a scene name"
+    dest_help: str = "dataset root to create (scene folders go inside)"
+    base_url_help: str = "folder URL holding <scene>.zip"
+    checksums_help: str = "file of '<sha256 or md5>  <scene>.zip' lines to verify against"
+
+
+def setup_archives(dataset: Dataset, dest: Path, names: list[str], base_url: str | None = None,
+                   checksums: dict[str, str] | None = None, keep_zips: bool = False, retries: int = 5,
+                   retry_wait_s: float = 3.0, timeout: float = 60.0, progress: bool = True) -> list[Path]:
+    """Download, verify and unpack each archive not set up already; returns the folders, in order."""
     dest = Path(dest)
     dest.mkdir(parents=True, exist_ok=True)
+    base_url = dataset.base_url if base_url is None else base_url
     done = []
-    for scene in scenes:
-        target = dest / scene
-        if (target / MARKER).exists():
-            print(f"{scene}: already set up in {target}")
-            done.append(target)
+    for name in names:
+        found = dataset.already(dest, name)
+        if found is not None:
+            print(f"{name}: already set up {dataset.where(found)}")
+            done += found
             continue
-        archive = dest / ".downloads" / f"{scene}.zip"
-        download(f"{base_url.rstrip('/')}/{scene}.zip", archive, retries=retries, retry_wait_s=retry_wait_s,
-                 timeout=timeout, progress=progress)
+        archive = dest / ".downloads" / f"{name}.zip"
+        download(dataset.url(base_url, name), archive, retries=retries, retry_wait_s=retry_wait_s, timeout=timeout,
+                 progress=progress)
         expected = (checksums or {}).get(archive.name)
         if expected:
             verify_digest(archive, expected)
-        unpack_scene(archive, dest, scene)
+        made = dataset.unpack(archive, dest, name)
         if not keep_zips:
             archive.unlink()
-        print(f"{scene}: ready in {target}")
-        done.append(target)
+        print(f"{name}: ready {dataset.where(made)}")
+        done += made
     return done
 
 
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+def run_cli(dataset: Dataset, argv: list[str] | None = None) -> int:
+    """A setup script's ``main``: parse the command line, set up, and turn errors into one line and an exit code."""
+    p = argparse.ArgumentParser(description=dataset.doc.split("\n\n")[0],
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("dest", help="dataset root to create (scene folders go inside)")
-    p.add_argument("--scenes", default=",".join(SCENES), help="comma-separated scene names")
-    p.add_argument("--base-url", default=DEFAULT_BASE_URL, help="folder URL holding <scene>.zip")
-    p.add_argument("--checksums", default=None, help="file of '<sha256 or md5>  <scene>.zip' lines to verify against")
+    p.add_argument("dest", help=dataset.dest_help)
+    p.add_argument(dataset.option, default=",".join(dataset.names), help=dataset.option_help)
+    p.add_argument("--base-url", default=dataset.base_url, help=dataset.base_url_help)
+    p.add_argument("--checksums", default=None, help=dataset.checksums_help)
     p.add_argument("--keep-zips", action="store_true", help="keep the downloaded archives after unpacking")
     p.add_argument("--retries", type=int, default=5, help="retries per archive after a failed transfer")
     p.add_argument("--retry-wait", type=float, default=3.0, help="seconds before the first retry (grows linearly)")
     p.add_argument("--timeout", type=float, default=60.0, help="seconds without data before a transfer is retried")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     args = p.parse_args(argv)
-    scenes = [s.strip() for s in args.scenes.split(",") if s.strip()]
+    names = [s.strip() for s in getattr(args, dataset.option.removeprefix("--")).split(",") if s.strip()]
     try:
-        if not scenes:
-            raise SetupError("--scenes: no scene given")
-        for s in scenes:
+        if not names:
+            raise SetupError(f"{dataset.option}: {dataset.none_given}")
+        for s in names:
             if not re.fullmatch(r"[A-Za-z0-9_-]+", s):
-                raise SetupError(f"--scenes: {s!r} is not a scene name")
+                raise SetupError(f"{dataset.option}: {s!r} {dataset.not_a_name}")
         checksums = read_checksums(Path(args.checksums)) if args.checksums else None
-        setup(Path(args.dest), scenes, args.base_url, checksums, args.keep_zips, args.retries, args.retry_wait,
-              args.timeout, progress=not args.quiet)
+        setup_archives(dataset, Path(args.dest), names, args.base_url, checksums, args.keep_zips, args.retries,
+                       args.retry_wait, args.timeout, progress=not args.quiet)
     except SetupError as e:
-        print(f"setup_7scenes: error: {e}", file=sys.stderr)
+        print(f"{dataset.prog}: error: {e}", file=sys.stderr)
         return 2
     except NetworkError as e:
-        print(f"setup_7scenes: error: {e}", file=sys.stderr)
+        print(f"{dataset.prog}: error: {e}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
-        print("setup_7scenes: interrupted (run again to resume)", file=sys.stderr)
+        print(f"{dataset.prog}: interrupted (run again to resume)", file=sys.stderr)
         return 130
     return 0
+
+
+# --- 7-Scenes -------------------------------------------------------------------------------------
+
+def _unpack_one(archive: Path, root: Path, scene: str) -> list[Path]:
+    return [unpack_scene(archive, root, scene)]
+
+
+SEVEN_SCENES = Dataset(prog="setup_7scenes", doc=__doc__, names=SCENES, base_url=DEFAULT_BASE_URL,
+                       unpack=_unpack_one)
+setup = functools.partial(setup_archives, SEVEN_SCENES)  # setup(dest, scenes, base_url, checksums, ...)
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_cli(SEVEN_SCENES, argv)
 
 
 if __name__ == "__main__":

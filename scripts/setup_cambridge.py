@@ -5,21 +5,20 @@
     python scripts/setup_cambridge.py data/cambridge --scenes KingsCollege,ShopFacade
 
 Each archive ``<scene>.zip`` (University of Cambridge repository) holds ``<scene>/`` with ``dataset_train.txt``,
-``dataset_test.txt``, ``reconstruction.nvm`` and the ``seqN/`` image folders. Downloading, resuming and
-verification are those of ``setup_7scenes.py`` (HTTP Range, announced size, CRC-32 of every member,
-optional ``--checksums``); unpacking goes into a temporary folder renamed at the end, so DEST/<scene> is
-complete or absent, and the unpacked scene is checked: its split files parse and every image they list
-exists. The dataset's licence (CC BY-NC-SA 4.0) is on https://www.repository.cam.ac.uk/handle/1810/251342
+``dataset_test.txt``, ``reconstruction.nvm`` and the ``seqN/`` image folders. Downloading, resuming,
+verification and the command line are those of ``setup_7scenes.py`` (HTTP Range, announced size, CRC-32 of
+every member, optional ``--checksums``); unpacking goes into a temporary folder renamed at the end, so
+DEST/<scene> is complete or absent, and the unpacked scene is checked: its split files parse and every image
+they list exists. The dataset's licence (CC BY-NC-SA 4.0) is on https://www.repository.cam.ac.uk/handle/1810/251342
 
 Exit codes: 0 done, 2 bad arguments or a file that fails verification, 1 network failure after retries.
 Only the standard library (and tqdm, when present).
 """
 from __future__ import annotations
 
-import argparse
+import functools
 import json
 import os
-import re
 import shutil
 import sys
 import tempfile
@@ -27,20 +26,19 @@ import zipfile
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from setup_7scenes import (  # noqa: E402 - the sibling script holds the shared download and checks
-    NetworkError,
+from setup_7scenes import (  # noqa: E402 - the sibling script holds the shared download, checks, loop and CLI
+    MARKER,
+    Dataset,
     SetupError,
     _check_zip,
-    download,
-    read_checksums,
-    verify_digest,
+    run_cli,
+    setup_archives,
 )
 
 BASE_URL = "https://www.repository.cam.ac.uk/bitstream/handle/1810"
 # the repository's item number of each scene's archive
 HANDLES = {"KingsCollege": "251342", "OldHospital": "251340", "ShopFacade": "251336", "StMarysChurch": "251294",
            "GreatCourt": "251291"}
-MARKER = ".sceneloc_setup.json"
 SPLITS = ("dataset_train.txt", "dataset_test.txt")
 
 
@@ -95,65 +93,17 @@ def unpack_scene(archive: Path, root: Path, scene: str) -> Path:
     return target
 
 
-def setup(dest: Path, scenes: list[str], base_url: str = BASE_URL, checksums: dict[str, str] | None = None,
-          keep_zips: bool = False, retries: int = 5, retry_wait_s: float = 3.0, timeout: float = 60.0,
-          progress: bool = True) -> list[Path]:
-    dest = Path(dest)
-    dest.mkdir(parents=True, exist_ok=True)
-    done = []
-    for scene in scenes:
-        target = dest / scene
-        if (target / MARKER).exists():
-            print(f"{scene}: already set up in {target}")
-            done.append(target)
-            continue
-        archive = dest / ".downloads" / f"{scene}.zip"
-        download(scene_url(base_url, scene), archive, retries=retries, retry_wait_s=retry_wait_s, timeout=timeout,
-                 progress=progress)
-        expected = (checksums or {}).get(archive.name)
-        if expected:
-            verify_digest(archive, expected)
-        unpack_scene(archive, dest, scene)
-        if not keep_zips:
-            archive.unlink()
-        print(f"{scene}: ready in {target}")
-        done.append(target)
-    return done
+def _unpack_one(archive: Path, root: Path, scene: str) -> list[Path]:
+    return [unpack_scene(archive, root, scene)]
+
+
+CAMBRIDGE = Dataset(prog="setup_cambridge", doc=__doc__, names=tuple(HANDLES), base_url=BASE_URL, unpack=_unpack_one,
+                    url=scene_url, base_url_help="the repository, or a folder URL holding <scene>.zip")
+setup = functools.partial(setup_archives, CAMBRIDGE)  # setup(dest, scenes, base_url, checksums, ...)
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("dest", help="dataset root to create (scene folders go inside)")
-    p.add_argument("--scenes", default=",".join(HANDLES), help="comma-separated scene names")
-    p.add_argument("--base-url", default=BASE_URL, help="the repository, or a folder URL holding <scene>.zip")
-    p.add_argument("--checksums", default=None, help="file of '<sha256 or md5>  <scene>.zip' lines to verify against")
-    p.add_argument("--keep-zips", action="store_true", help="keep the downloaded archives after unpacking")
-    p.add_argument("--retries", type=int, default=5, help="retries per archive after a failed transfer")
-    p.add_argument("--retry-wait", type=float, default=3.0, help="seconds before the first retry (grows linearly)")
-    p.add_argument("--timeout", type=float, default=60.0, help="seconds without data before a transfer is retried")
-    p.add_argument("--quiet", action="store_true", help="no progress bars")
-    args = p.parse_args(argv)
-    scenes = [s.strip() for s in args.scenes.split(",") if s.strip()]
-    try:
-        if not scenes:
-            raise SetupError("--scenes: no scene given")
-        for s in scenes:
-            if not re.fullmatch(r"[A-Za-z0-9_-]+", s):
-                raise SetupError(f"--scenes: {s!r} is not a scene name")
-        checksums = read_checksums(Path(args.checksums)) if args.checksums else None
-        setup(Path(args.dest), scenes, args.base_url, checksums, args.keep_zips, args.retries, args.retry_wait,
-              args.timeout, progress=not args.quiet)
-    except SetupError as e:
-        print(f"setup_cambridge: error: {e}", file=sys.stderr)
-        return 2
-    except NetworkError as e:
-        print(f"setup_cambridge: error: {e}", file=sys.stderr)
-        return 1
-    except KeyboardInterrupt:
-        print("setup_cambridge: interrupted (run again to resume)", file=sys.stderr)
-        return 130
-    return 0
+    return run_cli(CAMBRIDGE, argv)
 
 
 if __name__ == "__main__":
