@@ -41,7 +41,6 @@ from sceneloc.files import write_payload
 from sceneloc.geometry import camera_center
 from sceneloc.localization.lens import MapCamera, camera_for_size
 from sceneloc.localization.localizer import Localizer
-from sceneloc.localization.trust import untrusted
 from sceneloc.mapping.build import map_images
 from sceneloc.mapping.map_folder import load_map, map_lenses
 from sceneloc.network.keyframes import MAX_KEYFRAMES
@@ -87,10 +86,18 @@ def reference_in_train_frame(full, part) -> tuple[dict[str, np.ndarray], float]:
     return out, float(np.sqrt(np.mean(resid ** 2)))
 
 
-def trusted_poses(results, keyframes_tried: bool) -> list[np.ndarray | None]:
-    """The poses the localizer's trust rules (sceneloc.localization.trust) let stand, of results found without them."""
-    return [x.cam_from_world if x.ok and not untrusted(x.refinement, x.network_agreement, x.inliers, x.points,
-                                                        keyframes_tried) else None for x in results]
+def localize_twice(model: Path, inputs: list, **options) -> tuple[list, list[np.ndarray | None], list[float]]:
+    """(results without the trust rules, the poses that stand with them, and their query times in ms) of
+    ``inputs`` (path or (path, K) each):
+    every pose's evidence and error is kept for studying the rules, and the verdict is the localizer's own
+    (some rules, such as the keyframes' check of a ``--refine none`` pose, need the localizer)."""
+    def run(trust):
+        loc = Localizer(model, device="cpu", trust=trust, **options)
+        return [loc.localize(x) if not isinstance(x, tuple) else loc.localize(x[0], K=x[1]) for x in inputs], loc
+
+    results, _ = run(False)
+    trusted, _ = run(True)
+    return results, [x.cam_from_world if x.ok else None for x in trusted], [x.time_ms for x in trusted]
 
 
 def corner_variant(text: str) -> tuple[str, int | None, bool]:
@@ -175,7 +182,7 @@ def main() -> None:
     def score(poses: list[np.ndarray | None], results=None, query_ms: list[float] | None = None) -> dict:
         t_m, r_deg = frame_errors(poses, [ref[n] for n, _ in queries])  # SfM units, not metres
         t_rel = t_m / spread
-        query_ms = [x.time_ms for x in results] if results is not None else query_ms
+        query_ms = query_ms if query_ms is not None else [x.time_ms for x in results]
         out = {"localized": int(sum(p is not None for p in poses)), "test": len(queries),
                "right": int(np.sum(t_rel <= RIGHT_T_REL)),
                "query_ms_median": round(float(np.median(query_ms)), 1) if query_ms else None,
@@ -202,32 +209,28 @@ def main() -> None:
                  "excluded": [e["name"] for e in r.excluded], "held_out": r.held_out}
         name = f"sceneloc {enc}" + ("" if len(args.minutes) == 1 else f" {tag}")
         for refine in ("auto", "none"):  # with the keyframes (where the model has them) and the network alone
-            # the trust rules are applied here (trusted_poses), so that the evidence kept is every pose's
-            loc = Localizer(model, device="cpu", refine=refine, trust=False)
-            results = [loc.localize(im.path, K=im.K) for _, im in queries]
-            key = name + (", network alone" if refine == "none" else ", keyframes" if loc.refine == "keyframes" else "")
-            rows[key] = {**build, **score(trusted_poses(results, loc.refine == "keyframes"), results)}
+            results, poses, ms = localize_twice(model, [(im.path, im.K) for _, im in queries], refine=refine)
+            has_kf = load_model(model).keyframes is not None
+            key = name + (", network alone" if refine == "none" else ", keyframes" if has_kf else "")
+            rows[key] = {**build, **score(poses, results, ms)}
             print(key, {k: v for k, v in rows[key].items() if k != "evidence_per_image"}, flush=True)
         if args.raw:
             for lens in ("auto", "none"):  # the raw photo through the map's lens, or as a pinhole photo
-                loc = Localizer(model, device="cpu", lens=lens, trust=False)
-                results = [loc.localize(Path(args.images, n)) for n, _ in queries]
+                results, poses, ms = localize_twice(model, [Path(args.images, n) for n, _ in queries], lens=lens)
                 key = name + ", raw photos, " + ("through the map's lens" if lens == "auto" else "no lens")
                 rows[key] = {**build, "intrinsics": sorted({x.intrinsics_source for x in results}),
-                             **score(trusted_poses(results, loc.refine == "keyframes"), results)}
+                             **score(poses, results, ms)}
                 print(key, {k: v for k, v in rows[key].items() if k != "evidence_per_image"}, flush=True)
         for kind in args.corners:  # the same network, keyframes of other corners
             other, secs, points = with_corners(model, out / "map_train", kind,
                                                set(build["excluded"]) | set(build["held_out"]))
             kf_build = {"keyframes_s": round(secs, 1), "keyframe_points": points}
-            loc = Localizer(other, device="cpu", trust=False)
-            results = [loc.localize(im.path, K=im.K) for _, im in queries]
-            rows[f"{name}, {kind} keyframes"] = {**build, **kf_build, **score(trusted_poses(results, True), results)}
+            results, poses, ms = localize_twice(other, [(im.path, im.K) for _, im in queries])
+            rows[f"{name}, {kind} keyframes"] = {**build, **kf_build, **score(poses, results, ms)}
             if args.raw:
-                loc = Localizer(other, device="cpu", lens="auto", trust=False)
-                results = [loc.localize(Path(args.images, n)) for n, _ in queries]
+                results, poses, ms = localize_twice(other, [Path(args.images, n) for n, _ in queries], lens="auto")
                 rows[f"{name}, {kind} keyframes, raw photos, through the map's lens"] = {
-                    **build, **kf_build, **score(trusted_poses(results, True), results)}
+                    **build, **kf_build, **score(poses, results, ms)}
             for key in [k for k in rows if k.startswith(f"{name}, {kind} keyframes")]:
                 print(key, {k: v for k, v in rows[key].items() if k != "evidence_per_image"}, flush=True)
     sift = SiftBaseline(out / "map_train")

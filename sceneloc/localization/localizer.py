@@ -42,7 +42,7 @@ from sceneloc.localization.pnp import (
     solve_pose,
 )
 from sceneloc.localization.queries import CameraOption, DecodedImage, Query, prepare_query
-from sceneloc.localization.trust import untrusted
+from sceneloc.localization.trust import disagrees, untrusted
 from sceneloc.network import int8
 from sceneloc.network.keyframes import detect
 from sceneloc.network.model_file import load_model
@@ -274,7 +274,8 @@ class Localizer:
                                           keyframe_mode=kr.mode, keyframe_inliers=kr.num_inliers,
                                           time_ms_keyframes=t_tracking, prior_used=True)
         t1 = time.perf_counter()
-        xyz, uv, gem_c = predict_query(self.model, rgb, K, int8=self.precision == "int8", descriptor=use_kf)
+        check = not use_kf and self.trust and self.model.keyframes is not None
+        xyz, uv, gem_c = predict_query(self.model, rgb, K, int8=self.precision == "int8", descriptor=use_kf or check)
         t2 = time.perf_counter()
         if prior is not None and not use_kf:
             r = solve_from_prior(uv, xyz, K, prior, threshold_px=thr, min_inliers=self.min_inliers,
@@ -317,13 +318,35 @@ class Localizer:
             if not self._refine_with_keyframes(res, rgb, gem_c, polish_network_pose, gray, corners) and res.ok:
                 polish_network_pose()  # the network's pose stands
             res.time_ms_keyframes += t_tracking  # the keyframes near the prior were matched too
+        verdict = None  # --refine none on a model with keyframes: theirs on the network's pose (None: they found none)
+        if res.ok and check:
+            verdict = self._check_network_pose(res, rgb, gem_c)
         if res.ok:
             res.network_agreement = int(np.sum(reprojection_errors(uv, xyz, K, res.cam_from_world) < thr))
-            why = untrusted(res.refinement, res.network_agreement, res.inliers, res.points, use_kf) if self.trust else ""
+            if not self.trust:
+                why = ""
+            elif verdict is not None:
+                why = verdict
+            else:
+                why = untrusted(res.refinement, res.network_agreement, res.inliers, res.points, use_kf or check)
             if why:
                 res.status, res.reason, res.cam_from_world = "failed", why, None
         res.time_ms = 1000 * (time.perf_counter() - t0)
         return res
+
+    def _check_network_pose(self, res: LocalizationResult, rgb: np.ndarray, gem_c: np.ndarray | None) -> str | None:
+        """``--refine none``: the pose stays the network's and the keyframes are the independent evidence for it.
+        Started from it (and by descriptor where that fails), do they find a pose near it? "" where they do, why
+        not where they find another, None where they find none (then the share rule decides, as when the
+        keyframes do not confirm a pose of the default path)."""
+        t = time.perf_counter()
+        gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
+        kr = refine_pose(self.model.keyframes, gray, res.K, res.cam_from_world, gem_c,
+                         corners=detect(gray, self._keyframe_detector()))
+        res.time_ms_keyframes = 1000 * (time.perf_counter() - t)
+        if not kr.ok or self._too_far(kr.cam_from_world):
+            return None
+        return disagrees(res.cam_from_world, kr.cam_from_world, self._scale)
 
     def _refine_with_keyframes(self, res: LocalizationResult, rgb: np.ndarray, gem_c: np.ndarray,
                                polish_network_pose: Callable[[], np.ndarray], gray: np.ndarray | None = None,

@@ -263,7 +263,19 @@ def test_trained_model_keeps_keyframes_and_localizes_with_them(tmp_path, kf_scen
     assert rough.keyframe_mode == "prior" and pose_error(rough.cam_from_world, f.cam_from_world)[0] < 0.01
     none = sceneloc.Localizer(model, device="cpu", refine="none")
     r = none.localize(scene.test[0].color_path)
-    assert r.refinement == "" and r.time_ms_keyframes == 0
+    assert r.refinement == "" and (r.time_ms_keyframes > 0) == r.ok  # the keyframes check an ok network pose
+    # ... and contradict a network pose 0.5 m off, not one 1 cm off (the keyframes find the true pose either way)
+    from sceneloc.localization.trust import CHECK_MAX_SHIFT_SCALES
+    from sceneloc.network.predict import predict_query
+
+    assert 0.5 > CHECK_MAX_SHIFT_SCALES * none._scale > 0.01
+    rgb = scene.load_color(f)
+    _, _, gem_c = predict_query(none.model, rgb, scene.K, descriptor=True)
+    for t_m, deg, agree in ((0.5, 20.0, False), (0.01, 0.5, True)):
+        res = LocalizationResult("q", "ok", "", _perturbed(f.cam_from_world, t_m, deg), scene.width, scene.height,
+                                 scene.K)
+        verdict = none._check_network_pose(res, rgb, gem_c)
+        assert verdict == "" if agree else verdict.startswith("unconfirmed: the keyframes"), verdict
     # the JSON output says how each pose was found
     out = tmp_path / "poses.json"
     res = subprocess.run([sys.executable, "-m", "sceneloc", "localize", str(model), str(scene.test[0].color_path),

@@ -1,8 +1,11 @@
 """When a pose is ok: the evidence rules of sceneloc/localization/trust.py."""
 from __future__ import annotations
 
+import numpy as np
+
+from sceneloc.geometry import make_rigid
 from sceneloc.localization import trust
-from sceneloc.localization.trust import untrusted
+from sceneloc.localization.trust import disagrees, untrusted
 
 
 def test_a_keyframe_pose_needs_the_networks_cells_to_agree():
@@ -17,3 +20,13 @@ def test_a_network_pose_needs_a_larger_share_when_keyframes_did_not_confirm_it()
     assert untrusted("", 400, 400, 1064, keyframes_tried=True) == ""
     # without keyframes tried (--refine none, or a model without them) RANSAC's own checks decide
     assert untrusted("", 100, 100, 1200, keyframes_tried=False) == ""
+
+
+def test_refine_none_the_keyframes_pose_must_land_near_the_networks():
+    """The keyframes' pose within 10% of the scene radius and 10 degrees of the network's, or the pose is turned down."""
+    net = np.eye(4)
+    c, s = np.cos(np.radians(12.0)), np.sin(np.radians(12.0))
+    turned = make_rigid(np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]]), np.zeros(3))
+    assert disagrees(net, make_rigid(np.eye(3), np.array([0.15, 0, 0])), scale=2.0) == ""  # 15 cm of 20
+    assert disagrees(net, make_rigid(np.eye(3), np.array([0.3, 0, 0])), scale=2.0).startswith("unconfirmed")
+    assert disagrees(net, turned, scale=2.0).startswith("unconfirmed")  # 12 degrees
