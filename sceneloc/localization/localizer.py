@@ -341,8 +341,14 @@ class Localizer:
         keyframes do not confirm a pose of the default path)."""
         t = time.perf_counter()
         gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
-        kr = refine_pose(self.model.keyframes, gray, res.K, res.cam_from_world, gem_c,
-                         corners=detect(gray, self._keyframe_detector()))
+        corners = detect(gray, self._keyframe_detector())
+        kr = refine_pose(self.model.keyframes, gray, res.K, res.cam_from_world, None, corners=corners)
+        if not confident(kr) and gem_c is not None:
+            # by descriptor among all keyframes: refine_pose's own retrieval skips those tried near the prior, and
+            # near a wrong pose those can be the most similar ones
+            again = refine_pose(self.model.keyframes, gray, res.K, None, gem_c, corners=corners)
+            if again.ok and (not kr.ok or again.num_inliers > kr.num_inliers):
+                kr = again
         res.time_ms_keyframes = 1000 * (time.perf_counter() - t)
         if not kr.ok or self._too_far(kr.cam_from_world):
             return None
