@@ -221,6 +221,12 @@ def main() -> None:
                 rows[key] = {**build, "intrinsics": sorted({x.intrinsics_source for x in results}),
                              **score(poses, results, ms)}
                 print(key, {k: v for k, v in rows[key].items() if k != "evidence_per_image"}, flush=True)
+            # the network alone as users get it: the raw photos through the map's lens
+            results, poses, ms = localize_twice(model, [Path(args.images, n) for n, _ in queries], lens="auto",
+                                                refine="none")
+            key = name + ", network alone, raw photos, through the map's lens"
+            rows[key] = {**build, **score(poses, results, ms)}
+            print(key, {k: v for k, v in rows[key].items() if k != "evidence_per_image"}, flush=True)
         for kind in args.corners:  # the same network, keyframes of other corners
             other, secs, points = with_corners(model, out / "map_train", kind,
                                                set(build["excluded"]) | set(build["held_out"]))

@@ -25,10 +25,11 @@ MIN_NETWORK_AGREEMENT = 5  # network cells within the threshold under a keyframe
 MIN_SHARE = 0.0
 # Lund: every pose the keyframes did not confirm was 13-120% of the camera spread off, at 8-24% inliers
 MIN_SHARE_UNCONFIRMED = 0.3  # ... where the model's keyframes were tried and did not confirm it
-# --refine none: the keyframes' pose, started from the network's, within this of it (10% of the scene radius:
-# 21 cm in the default room). The network's wrong ok poses of the default builds were 0.25-0.9 m off and
-# image-consistent (hundreds of keyframe matches agree within 5 px), so only the keyframes' own pose tells them
-CHECK_MAX_SHIFT_SCALES = 0.1
+# --refine none: the keyframes' pose, started from the network's, within this of it: 5% of the scene radius, 11 cm
+# in the default room (a wrong pose is 25 cm off there) and on Lund 5% of the camera spread (where 5% is wrong).
+# The network's wrong ok poses of the default builds were 0.25-0.9 m off and image-consistent (hundreds of
+# keyframe matches agree within 5 px), so only the keyframes' own pose tells them (docs/experiments/2026-12-18_trust.md)
+CHECK_MAX_SHIFT_SCALES = 0.05
 CHECK_MAX_ROTATION_DEG = 10.0
 
 

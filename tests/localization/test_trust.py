@@ -23,10 +23,10 @@ def test_a_network_pose_needs_a_larger_share_when_keyframes_did_not_confirm_it()
 
 
 def test_refine_none_the_keyframes_pose_must_land_near_the_networks():
-    """The keyframes' pose within 10% of the scene radius and 10 degrees of the network's, or the pose is turned down."""
+    """The keyframes' pose within 5% of the scene radius and 10 degrees of the network's, or the pose is turned down."""
     net = np.eye(4)
     c, s = np.cos(np.radians(12.0)), np.sin(np.radians(12.0))
     turned = make_rigid(np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]]), np.zeros(3))
-    assert disagrees(net, make_rigid(np.eye(3), np.array([0.15, 0, 0])), scale=2.0) == ""  # 15 cm of 20
-    assert disagrees(net, make_rigid(np.eye(3), np.array([0.3, 0, 0])), scale=2.0).startswith("unconfirmed")
+    assert disagrees(net, make_rigid(np.eye(3), np.array([0.08, 0, 0])), scale=2.0) == ""  # 8 cm of 10
+    assert disagrees(net, make_rigid(np.eye(3), np.array([0.15, 0, 0])), scale=2.0).startswith("unconfirmed")
     assert disagrees(net, turned, scale=2.0).startswith("unconfirmed")  # 12 degrees
