@@ -111,8 +111,9 @@ def run_sceneloc(scene: Scene, train_source: Path, model_path: Path, reuse: bool
     runs = [run]
     if localizer.refine == "keyframes":
         alone = MethodRun("sceneloc_network", build_s=run.build_s, map_bytes=run.map_bytes,
-                          notes=["the same model's network alone: its RANSAC pose, LM and Cauchy refinement, no "
-                                 "keyframes (map bytes: the whole file)"])
+                          notes=["the same model's network alone: its RANSAC pose, LM and Cauchy refinement; the "
+                                 "keyframes only check it (trust), their time in the query's (map bytes: the whole "
+                                 "file)"])
         _localize_all(scene, alone, queries(Localizer(model_path, device=device, precision=precision, refine="none")),
                       progress)
         runs.append(alone)
