@@ -7,7 +7,10 @@
    the shared training cameras' centres (pycolmap.estimate_sim3d).
 4. Each encoder trains for ``--minutes`` on the training map (SfM points as targets, tracks for the
    multi-view loss); sceneloc (with its keyframes, triangulated from the training poses, and with the network
-   alone) and the SIFT baseline localize the test images (undistorted, reference K).
+   alone) and the SIFT baseline localize the test images (undistorted, reference K). These rows are biased: the
+   reference K is the full map's calibration, not the training map's that both methods were built with (on Lund
+   f = 744.1 px at 1028 px width against 706.7 at 1036), and every method, SIFT included, comes out 2-3% of the
+   camera spread off. Read the raw rows (5), which go through the training map's own lens.
 5. The raw test photos, as a user has them (``--raw``): sceneloc through the training map's lens (the model
    file's camera, ``--camera auto``) and as pinhole photos (``--camera none``: EXIF focal, else the training
    camera), and the SIFT baseline on the photos undistorted through the same map camera.
