@@ -89,18 +89,17 @@ def reference_in_train_frame(full, part) -> tuple[dict[str, np.ndarray], float]:
     return out, float(np.sqrt(np.mean(resid ** 2)))
 
 
-def localize_twice(model: Path, inputs: list, **options) -> tuple[list, list[np.ndarray | None], list[float]]:
-    """(results without the trust rules, the poses that stand with them, and their query times in ms) of
-    ``inputs`` (path or (path, K) each):
-    every pose's evidence and error is kept for studying the rules, and the verdict is the localizer's own
-    (some rules, such as the keyframes' check of a ``--refine none`` pose, need the localizer)."""
+def localize_twice(model: Path, inputs: list, **options) -> tuple[list, list, str]:
+    """(results without the trust rules, results with them, the refinement used) of ``inputs`` (path or
+    (path, K) each): every pose's evidence and error is kept for studying the rules, and the verdict is the
+    localizer's own (some rules, such as the keyframes' check of a ``--refine none`` pose, need the localizer)."""
     def run(trust):
         loc = Localizer(model, device="cpu", trust=trust, **options)
         return [loc.localize(x) if not isinstance(x, tuple) else loc.localize(x[0], K=x[1]) for x in inputs], loc
 
     results, _ = run(False)
-    trusted, _ = run(True)
-    return results, [x.cam_from_world if x.ok else None for x in trusted], [x.time_ms for x in trusted]
+    trusted, loc = run(True)
+    return results, trusted, loc.refine
 
 
 def corner_variant(text: str) -> tuple[str, int | None, bool]:
@@ -202,6 +201,12 @@ def main() -> None:
                                          for x, x_t, x_r in zip(results, *raw_errors(results))]
         return out
 
+    def score_twice(results, trusted) -> dict:
+        """:func:`score` of the poses that stand under the trust rules, with every result's evidence."""
+        return score([x.cam_from_world if x.ok else None for x in trusted], results, [x.time_ms for x in trusted])
+
+    undistorted = [(im.path, im.K) for _, im in queries]
+    raw = [Path(args.images, n) for n, _ in queries]
     rows = {}
     for enc, minutes in ((e, m) for e in args.encoder for m in args.minutes):
         tag = "auto" if minutes == "auto" else f"{minutes:g}min"
@@ -212,34 +217,32 @@ def main() -> None:
                  "excluded": [e["name"] for e in r.excluded], "held_out": r.held_out}
         name = f"sceneloc {enc}" + ("" if len(args.minutes) == 1 else f" {tag}")
         for refine in ("auto", "none"):  # with the keyframes (where the model has them) and the network alone
-            results, poses, ms = localize_twice(model, [(im.path, im.K) for _, im in queries], refine=refine)
-            has_kf = load_model(model).keyframes is not None
-            key = name + (", network alone" if refine == "none" else ", keyframes" if has_kf else "")
-            rows[key] = {**build, **score(poses, results, ms)}
+            results, trusted, used = localize_twice(model, undistorted, refine=refine)
+            key = name + (", network alone" if refine == "none" else ", keyframes" if used == "keyframes" else "")
+            rows[key] = {**build, **score_twice(results, trusted)}
             print(key, {k: v for k, v in rows[key].items() if k != "evidence_per_image"}, flush=True)
         if args.raw:
             for lens in ("auto", "none"):  # the raw photo through the map's lens, or as a pinhole photo
-                results, poses, ms = localize_twice(model, [Path(args.images, n) for n, _ in queries], lens=lens)
+                results, trusted, _ = localize_twice(model, raw, lens=lens)
                 key = name + ", raw photos, " + ("through the map's lens" if lens == "auto" else "no lens")
                 rows[key] = {**build, "intrinsics": sorted({x.intrinsics_source for x in results}),
-                             **score(poses, results, ms)}
+                             **score_twice(results, trusted)}
                 print(key, {k: v for k, v in rows[key].items() if k != "evidence_per_image"}, flush=True)
             # the network alone as users get it: the raw photos through the map's lens
-            results, poses, ms = localize_twice(model, [Path(args.images, n) for n, _ in queries], lens="auto",
-                                                refine="none")
+            results, trusted, _ = localize_twice(model, raw, lens="auto", refine="none")
             key = name + ", network alone, raw photos, through the map's lens"
-            rows[key] = {**build, **score(poses, results, ms)}
+            rows[key] = {**build, **score_twice(results, trusted)}
             print(key, {k: v for k, v in rows[key].items() if k != "evidence_per_image"}, flush=True)
         for kind in args.corners:  # the same network, keyframes of other corners
             other, secs, points = with_corners(model, out / "map_train", kind,
                                                set(build["excluded"]) | set(build["held_out"]))
             kf_build = {"keyframes_s": round(secs, 1), "keyframe_points": points}
-            results, poses, ms = localize_twice(other, [(im.path, im.K) for _, im in queries])
-            rows[f"{name}, {kind} keyframes"] = {**build, **kf_build, **score(poses, results, ms)}
+            results, trusted, _ = localize_twice(other, undistorted)
+            rows[f"{name}, {kind} keyframes"] = {**build, **kf_build, **score_twice(results, trusted)}
             if args.raw:
-                results, poses, ms = localize_twice(other, [Path(args.images, n) for n, _ in queries], lens="auto")
+                results, trusted, _ = localize_twice(other, raw, lens="auto")
                 rows[f"{name}, {kind} keyframes, raw photos, through the map's lens"] = {
-                    **build, **kf_build, **score(poses, results, ms)}
+                    **build, **kf_build, **score_twice(results, trusted)}
             for key in [k for k in rows if k.startswith(f"{name}, {kind} keyframes")]:
                 print(key, {k: v for k, v in rows[key].items() if k != "evidence_per_image"}, flush=True)
     sift = SiftBaseline(out / "map_train")

@@ -32,7 +32,7 @@ def numpy_without_hugepages() -> bool:
     """
     if os.environ.get("NUMPY_MADVISE_HUGEPAGE"):
         return False
-    switch = getattr(getattr(getattr(np, "_core", None), "multiarray", None), "_set_madvise_hugepage", None)
+    switch = getattr(np._core.multiarray, "_set_madvise_hugepage", None)  # numpy >= 2 (pyproject); private
     if switch is None:
         return False
     switch(False)

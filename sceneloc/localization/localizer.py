@@ -242,6 +242,11 @@ class Localizer:
         res.lens = q.lens
         return res
 
+    def _keyframe_corners(self, rgb: np.ndarray) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray]]:
+        """(the query in gray, its corners of the keyframes' kind), as every keyframe step takes them."""
+        gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
+        return gray, detect(gray, self._keyframe_detector())
+
     def _keyframe_detector(self):
         det = getattr(self._local, "detector", None)
         if det is None:
@@ -263,8 +268,7 @@ class Localizer:
         t_tracking = 0.0
         if prior is not None and use_kf:
             t = time.perf_counter()
-            gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
-            corners = detect(gray, self._keyframe_detector())
+            gray, corners = self._keyframe_corners(rgb)
             # no descriptor: where the keyframes near the prior fail, full relocalization does the retrieval
             kr = refine_pose(self.model.keyframes, gray, K, prior, None, corners=corners)
             t_tracking = 1000 * (time.perf_counter() - t)
@@ -323,12 +327,10 @@ class Localizer:
             verdict = self._check_network_pose(res, rgb, gem_c)
         if res.ok:
             res.network_agreement = int(np.sum(reprojection_errors(uv, xyz, K, res.cam_from_world) < thr))
-            if not self.trust:
-                why = ""
-            elif verdict is not None:
-                why = verdict
-            else:
-                why = untrusted(res.refinement, res.network_agreement, res.inliers, res.points, use_kf or check)
+            why = ""
+            if self.trust:
+                why = verdict if verdict is not None else untrusted(res.refinement, res.network_agreement, res.inliers,
+                                                                    res.points, keyframes_tried=use_kf or check)
             if why:
                 res.status, res.reason, res.cam_from_world = "failed", why, None
         res.time_ms = 1000 * (time.perf_counter() - t0)
@@ -340,8 +342,7 @@ class Localizer:
         not where they find another, None where they find none (then the share rule decides, as when the
         keyframes do not confirm a pose of the default path)."""
         t = time.perf_counter()
-        gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
-        corners = detect(gray, self._keyframe_detector())
+        gray, corners = self._keyframe_corners(rgb)
         kr = refine_pose(self.model.keyframes, gray, res.K, res.cam_from_world, None, corners=corners)
         if not confident(kr) and gem_c is not None:
             # by descriptor among all keyframes: refine_pose's own retrieval skips those tried near the prior, and
@@ -368,8 +369,7 @@ class Localizer:
         """
         t = time.perf_counter()
         if corners is None:
-            gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
-            corners = detect(gray, self._keyframe_detector())
+            gray, corners = self._keyframe_corners(rgb)
         kr = refine_pose(self.model.keyframes, gray, res.K, res.cam_from_world if res.ok else None, gem_c,
                          corners=corners)
         t_polish = res.time_ms_ransac

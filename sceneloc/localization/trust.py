@@ -20,8 +20,9 @@ from sceneloc.geometry import pose_error
 # above chance: a network that has not learnt the scene agrees with 0-3 cells; over 1000 room test frames of 10
 # models (0.5-10 min builds) no keyframe pose was wrong, and 5 keep every right one of the 2- to 10-minute models
 MIN_NETWORK_AGREEMENT = 5  # network cells within the threshold under a keyframe pose
-# the network's pose of a model without keyframes: RANSAC's checks alone, as before. 30% would turn 66 wrong ok poses of 1000 into 1 but cost 38 right ones, all in builds of 2
-# minutes or less, and models of tests and users that have no keyframes (docs/experiments/2026-12-18_trust.md)
+# the network's pose of a model without keyframes: RANSAC's checks alone, as before. 30% would turn 66 wrong ok
+# poses of 1000 into 1 but cost 38 right ones, all in builds of 2 minutes or less, and models of tests and users
+# that have no keyframes (docs/experiments/2026-12-18_trust.md)
 MIN_SHARE = 0.0
 # Lund: every pose the keyframes did not confirm was 13-120% of the camera spread off, at 8-24% inliers
 MIN_SHARE_UNCONFIRMED = 0.3  # ... where the model's keyframes were tried and did not confirm it

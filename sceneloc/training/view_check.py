@@ -73,7 +73,8 @@ def pair_agreement(uv_i: np.ndarray, uv_j: np.ndarray, K_i: np.ndarray, K_j: np.
     if lifted_i is not None and lifted_j is not None:
         lifted_i, lifted_j = tuple(x[keep] for x in lifted_i), tuple(x[keep] for x in lifted_j)
         agree, usable = np.zeros(len(a), bool), np.zeros(len(a), bool)
-        for src, dst, Kd, Td, (xyz, ok) in ((a, b, K_j, cam_from_world_j, lifted_i), (b, a, K_i, cam_from_world_i, lifted_j)):
+        for src, dst, Kd, Td, (xyz, ok) in ((a, b, K_j, cam_from_world_j, lifted_i),
+                                             (b, a, K_i, cam_from_world_i, lifted_j)):
             cam = xyz @ Td[:3, :3].T + Td[:3, 3]
             front = ok & (cam[:, 2] > 1e-6)
             proj = (cam[front] @ Kd.T)
