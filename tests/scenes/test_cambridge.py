@@ -127,14 +127,16 @@ def test_malformed_files_name_file_and_line(cambridge, tmp_path, edit, needle):
 def test_a_model_trained_on_the_layout_localizes_back_to_ground_truth(tiny_scene, tmp_path):
     """The pose convention end to end: train on the Cambridge copy (no depth: points triangulated from its
     poses), localize its frames, compare with the renderer's ground truth read by the 7-Scenes reader. Training
-    views (pinned by the keyframes) rather than test views: a 150-step model at 160x120 verifies few of those,
-    and the convention is the question here."""
+    views (pinned by the keyframes) rather than test views: a short model at 160x120 verifies few of those, and
+    the convention is the question here. 300 steps, not 150: a keyframe pose stands only where the network's cells
+    agree with it, and after 150 steps 5-7 of the 10 views did (5 on CI, 6-7 on an AVX2 CPU in fp32), after 300
+    8-10 (four seeds)."""
     import sceneloc
     from sceneloc.geometry import pose_error
 
     root = write_cambridge(load_7scenes(tiny_scene), tmp_path / "Landmark")
     model = tmp_path / "m.pt"
-    sceneloc.train(root, model, minutes=None, iterations=150, device="cpu", progress=False, seed=0)
+    sceneloc.train(root, model, minutes=None, iterations=300, device="cpu", progress=False, seed=0)
     scene = load_scene(root)
     loc = sceneloc.Localizer(model, device="cpu")
     gt = load_7scenes(tiny_scene)
