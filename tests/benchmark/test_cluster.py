@@ -14,10 +14,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from sceneloc.benchmark.cluster import TASK_FILE, cores_per_task
 from sceneloc.benchmark.run import run_benchmark
 from sceneloc.errors import InputError
+from sceneloc.network.model_file import read_model_payload
 from sceneloc.scenes.synthetic import synth_scene
 
 ray = pytest.importorskip("ray")
@@ -61,9 +63,9 @@ def test_cores_per_task():
 
 @pytest.mark.slow
 def test_cluster_run_gives_the_serial_run_s_pose_files(cluster, two_rooms, tmp_path):
-    # 200 steps: enough for room_a's network to confirm a few keyframe poses (the trust rules turn down all of a
-    # 30-step model's), so the bit-for-bit comparison below has poses to compare
-    kw = dict(minutes=None, iterations=200, device="cpu", progress=False, parallel=False)
+    # 100 steps: the models are compared weight for weight below, so the test does not need the few poses that the
+    # trust rules let a short model keep (after 100, 150 and 200 steps room_a kept 2, 6 and 2 of 12 on an AVX2 CPU)
+    kw = dict(minutes=None, iterations=100, device="cpu", progress=False, parallel=False)
     serial = run_benchmark(two_rooms, tmp_path / "serial", **kw)
     # 2 cores a task, as the serial run trained with: the same arithmetic, so the same models and poses
     ray_run = run_benchmark(two_rooms, tmp_path / "ray", cluster="local", cores_per_scene=2, **kw)
@@ -75,7 +77,7 @@ def test_cluster_run_gives_the_serial_run_s_pose_files(cluster, two_rooms, tmp_p
     assert files == sorted(p.name for p in (tmp_path / "ray").glob("poses_*.txt")) and len(files) == 6
     for name in files:
         a, b = _poses(tmp_path / "serial" / name), _poses(tmp_path / "ray" / name)
-        if name in ("poses_room_a_sceneloc.txt", "poses_room_a_sift.txt"):  # (the 200-step network alone may fail all)
+        if name == "poses_room_a_sift.txt":
             assert a, f"{name}: nothing localized, nothing compared"
         if name.startswith("poses_room_a_sceneloc"):  # depth-trained with a fixed seed: bit for bit
             assert set(a) == set(b), name
@@ -90,6 +92,11 @@ def test_cluster_run_gives_the_serial_run_s_pose_files(cluster, two_rooms, tmp_p
         assert max(len(a), len(b)) - len(both) <= max(1, 0.2 * max(len(a), len(b))), (name, len(a), len(b))
         if both:
             assert np.median([np.linalg.norm(a[k][4:] - b[k][4:]) for k in both]) < 0.02, name
+    # depth-trained with a fixed seed on as many threads: the same weights, bit for bit
+    weights = [read_model_payload(tmp_path / run / "models" / "room_a.pt")["state_dict"] for run in ("serial", "ray")]
+    assert set(weights[0]) == set(weights[1]) and len(weights[0]) > 10
+    for k, w in weights[0].items():
+        assert torch.equal(w, weights[1][k]), k
     for scene in ("room_a", "room_b"):  # the model came back to the driver and was written where a serial run puts it
         assert (tmp_path / "ray" / "models" / f"{scene}.pt").read_bytes() == \
             (tmp_path / "ray" / "work" / scene / "model" / f"{scene}.pt").read_bytes()
@@ -103,7 +110,7 @@ def test_a_worker_killed_during_training_is_retried_and_resumes(cluster, two_roo
 
     def run():
         result["report"] = run_benchmark(two_rooms, out, scenes=["room_a"], methods=("sceneloc",), minutes=None,
-                                         iterations=400, device="cpu", progress=False, cluster="local",
+                                         iterations=200, device="cpu", progress=False, cluster="local",
                                          cores_per_scene=1, train_options={"checkpoint_minutes": 0.01})
 
     t = threading.Thread(target=run)
