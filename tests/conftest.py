@@ -39,11 +39,17 @@ def kf_scene(tmp_path_factory) -> Path:
 @pytest.fixture(scope="session")
 def small_model(tiny_scene, tmp_path_factory) -> Path:
     """A small network fitted to the tiny scene (helpers.train_small_model), trained once for every test module."""
+    import torch
     from helpers import train_small_model
 
-    # on both threads (OMP_NUM_THREADS=2 above): pytest runs one test at a time, and 150 steps took 9.1-11.2 s on 2
-    # threads against 13.6-18.4 s on 1 (an idle 2-core AMD EPYC, AVX2); it was the suite's slowest setup
-    return train_small_model(tiny_scene, tmp_path_factory.mktemp("model") / "small.pt")
+    # one thread: the serve tests' session thresholds hold for the weights it gives; on two threads (1.3x faster
+    # to train) the model came out different, and a session's prior stood on 1 of 11 frames instead of most
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        return train_small_model(tiny_scene, tmp_path_factory.mktemp("model") / "small.pt")
+    finally:
+        torch.set_num_threads(threads)
 
 
 @pytest.fixture(scope="session")
