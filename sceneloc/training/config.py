@@ -33,7 +33,11 @@ class TrainConfig:
     # second 1-minute cycle (a warm restart) left it worse than one 2-minute build (docs/experiments/2026-12-18_build-to-accuracy.md);
     # without the bookkeeping that 2-minute cycle spent outside training, 1.5 minutes train more steps than it
     # did (docs/experiments/2026-12-18_numpy-hugepages.md)
-    first_minutes: float = option(1.5, "with --minutes auto: the first cycle's minutes")
+    # 4 without native bf16, where an end-to-end step costs about 4.5x as much: on the default room the 1.5-minute
+    # start took cycles of 1.5, 1.5 and 3 minutes (379 s build, network alone 68%), one 4-minute cycle 260 s (73%),
+    # one 3-minute cycle 199 s but 99.0% and 42% (docs/experiments/2026-12-19_first-cycle-without-bf16.md)
+    first_minutes: float | None = option(None, "with --minutes auto: the first cycle's minutes (default: 1.5 on "
+                                         "CUDA or a CPU with native bf16, else 4)", float)
     validation_views: int = option(8, "with --minutes auto: training views held out to decide when to stop (at "
                                    "most one in 12; none in scenes of fewer than 12 views, which train one cycle)")
     check_views: bool = option(True, "before training, leave out views whose poses disagree with their "
@@ -84,3 +88,14 @@ class TrainConfig:
     threads: int | None = option(None, "torch CPU threads (default: all cores; on a machine busy with other work 1 "
                                  "is much faster)", int)
     seed: int = option(0, "random seed")
+
+
+def fill_speed_defaults(cfg: TrainConfig, fast: bool) -> TrainConfig:
+    """``cfg`` with the defaults that depend on the device's speed filled in where left None; ``fast``: CUDA or a
+    CPU with native bf16."""
+    if cfg.buffer_passes is None:
+        cfg.buffer_passes = 2 if fast else 1
+    if cfg.first_minutes is None:
+        cfg.first_minutes = 1.5 if fast else 4.0
+    return cfg
+

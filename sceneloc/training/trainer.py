@@ -35,7 +35,7 @@ from sceneloc.runtime import autocast, cpu_has_fast_bf16, numpy_without_hugepage
 from sceneloc.training.auto import Validation, cycle_minutes, stop_reason, threshold_t, validate, validation_views
 from sceneloc.training.batches import make_batch
 from sceneloc.training.buffer import build_buffer, head_flat
-from sceneloc.training.config import TrainConfig
+from sceneloc.training.config import TrainConfig, fill_speed_defaults
 from sceneloc.training.keyframes import build_keyframes, training_views
 from sceneloc.training.objective import PhaseContext, make_cells, phase_context, scene_loss
 from sceneloc.training.sources import load_training_set
@@ -120,8 +120,9 @@ def _train(scene, model_path, minutes, iterations, supervision, device, resume, 
         raise InputError(f"train: head_warmup + head_fraction must be below 1, got {warmup} + {cfg.head_fraction}")
     model_path = Path(model_path)
     dev = pick_device(device)
-    if cfg.buffer_passes is None:
-        cfg.buffer_passes = 2 if dev.type == "cuda" or cpu_has_fast_bf16() else 1
+    fill_speed_defaults(cfg, fast=dev.type == "cuda" or cpu_has_fast_bf16())
+    if not cfg.first_minutes > 0:
+        raise InputError(f"train: --first-minutes must be positive, got {cfg.first_minutes}")
     torch.manual_seed(cfg.seed)
     if dev.type == "cpu" and cfg.threads:  # otherwise torch's default: OMP_NUM_THREADS, else all cores
         torch.set_num_threads(cfg.threads)

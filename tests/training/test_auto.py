@@ -74,3 +74,14 @@ def test_auto_holds_views_out_validates_and_says_why_it_stopped(tmp_path):
     kf = load_model(model).keyframes
     assert kf is not None and not set(kf.names) & set(r.held_out)  # held out of the keyframes too
     assert meta["training"]["frames"] == 80 - 6
+
+
+def test_the_first_cycle_is_longer_without_native_bf16():
+    """Without fast bf16 an end-to-end step costs about 4.5x as much: 4 minutes first, not 1.5; a value given stays."""
+    from sceneloc.training.config import TrainConfig, fill_speed_defaults
+
+    assert fill_speed_defaults(TrainConfig(), fast=True).first_minutes == 1.5
+    slow = fill_speed_defaults(TrainConfig(), fast=False)
+    assert slow.first_minutes == 4.0 and slow.buffer_passes == 1
+    assert fill_speed_defaults(TrainConfig(first_minutes=0.5, buffer_passes=2), fast=False).first_minutes == 0.5
+    assert cycle_minutes(0, slow.first_minutes, 10.0, 0.0) == 4.0 and cycle_minutes(1, 4.0, 10.0, 4.0) == 4.0
