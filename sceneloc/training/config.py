@@ -34,8 +34,8 @@ class TrainConfig:
     # without the bookkeeping that 2-minute cycle spent outside training, 1.5 minutes train more steps than it
     # did (docs/experiments/2026-12-18_numpy-hugepages.md)
     # 4 without native bf16, where an end-to-end step costs about 4.5x as much: on the default room the 1.5-minute
-    # start took cycles of 1.5, 1.5 and 3 minutes (379 s build, network alone 68%), one 4-minute cycle 260 s (73%),
-    # one 3-minute cycle 199 s but 99.0% and 42% (docs/experiments/2026-12-19_first-cycle-without-bf16.md)
+    # start took cycles of 1.5, 1.5 and 3 minutes (379 s build, network alone 68%), one 4-minute cycle 259-260 s
+    # (67-73%), one 3-minute cycle 199 s but 99.0% and 42% (docs/experiments/2026-12-19_first-cycle-without-bf16.md)
     first_minutes: float | None = option(None, "with --minutes auto: the first cycle's minutes (default: 1.5 on "
                                          "CUDA or a CPU with native bf16, else 4)", float)
     validation_views: int = option(8, "with --minutes auto: training views held out to decide when to stop (at "
@@ -98,4 +98,3 @@ def fill_speed_defaults(cfg: TrainConfig, fast: bool) -> TrainConfig:
     if cfg.first_minutes is None:
         cfg.first_minutes = 1.5 if fast else 4.0
     return cfg
-
