@@ -42,7 +42,7 @@ from sceneloc.localization.pnp import (
     solve_pose,
 )
 from sceneloc.localization.queries import CameraOption, DecodedImage, Query, prepare_query
-from sceneloc.localization.trust import disagrees, untrusted
+from sceneloc.localization.trust import SceneExtent, disagrees, untrusted
 from sceneloc.network import int8
 from sceneloc.network.keyframes import detect
 from sceneloc.network.model_file import load_model
@@ -52,18 +52,17 @@ from sceneloc.runtime import one_blas_thread, pick_device
 # At 640-pixel image width (the field's usual scale), see threshold_for_width. 20 px measured best among 10-40 px
 # (the network's coordinates are off by a few cm, so 10 px is too strict; docs/method.md, "Figures behind the code").
 DEFAULT_THRESHOLD_PX = 20.0
-MAX_CENTER_DISTANCE_SCALES = 10.0  # a camera this many scene radii from the scene centre is implausible
 # Below 5% of the cells as inliers a pose is what chance gives, not a localization: wrong poses of a poor model
 # stayed under it, right ones of a decent model far above (docs/method.md, "Figures behind the code").
 DEFAULT_MIN_INLIER_RATIO = 0.05
 MIN_SPREAD_SCALES = 0.01  # inlier points spanning less than 1% of the scene radius cannot fix a pose
 PRECISIONS = ("auto", "int8", "fp32")  # of the encoder at query time (Localizer)
 REFINEMENTS = ("auto", "keyframes", "none")  # the last step of a query (Localizer)
-# A pose found from a motion prior (Localizer.localize's prior_cam_from_world) stands only this close to the prior:
-# farther, the prior disagrees with the image and the query falls back to full relocalization. Frames of one camera
-# a second apart move well under this; the keyframe gate (40 px at 640) already keeps the pose near the prior, this
-# is the second guard for the network-only path, whose LM may slide to another minimum
-PRIOR_MAX_SHIFT_SCALES = 0.25  # of the scene radius
+# A pose found from a motion prior (Localizer.localize's prior_cam_from_world) stands only this close to the prior
+# (trust.SceneExtent.prior_max_shift): farther, the prior disagrees with the image and the query falls back to full
+# relocalization. Frames of one camera a second apart move well under this; the keyframe gate (40 px at 640) already
+# keeps the pose near the prior, this is the second guard for the network-only path, whose LM may slide to another
+# minimum
 PRIOR_MAX_ROTATION_RAD = math.radians(30.0)
 
 
@@ -213,6 +212,7 @@ class Localizer:
         self.camera = camera or CameraOption()
         self._center = self.model.net.center.detach().cpu().numpy().reshape(3).astype(float)
         self._scale = float(self.model.net.scale)
+        self._extent = SceneExtent.from_meta(self.model.meta)
         self._scene_cache: dict = {}
 
     def localize(self, image: str | Path | np.ndarray | DecodedImage, K: np.ndarray | None = None,
@@ -257,7 +257,7 @@ class Localizer:
 
     def _near_prior(self, cam_from_world: np.ndarray, prior_cam_from_world: np.ndarray) -> bool:
         dt, dr = pose_error(cam_from_world, prior_cam_from_world)
-        return dt <= PRIOR_MAX_SHIFT_SCALES * self._scale and dr <= PRIOR_MAX_ROTATION_RAD
+        return dt <= self._extent.prior_max_shift and dr <= PRIOR_MAX_ROTATION_RAD
 
     def _solve(self, rgb: np.ndarray, K: np.ndarray, source: str, name: str, t0: float,
                prior: np.ndarray | None = None) -> LocalizationResult:
@@ -353,7 +353,7 @@ class Localizer:
         res.time_ms_keyframes = 1000 * (time.perf_counter() - t)
         if not kr.ok or self._too_far(kr.cam_from_world):
             return None
-        return disagrees(res.cam_from_world, kr.cam_from_world, self._scale)
+        return disagrees(res.cam_from_world, kr.cam_from_world, self._extent)
 
     def _refine_with_keyframes(self, res: LocalizationResult, rgb: np.ndarray, gem_c: np.ndarray,
                                polish_network_pose: Callable[[], np.ndarray], gray: np.ndarray | None = None,
@@ -391,18 +391,21 @@ class Localizer:
     def _too_far(self, cam_from_world: np.ndarray) -> float | None:
         """The camera's distance from the scene centre (m) where it is implausibly far, else None."""
         dist = float(np.linalg.norm(camera_center(cam_from_world) - self._center))
-        return dist if dist > MAX_CENTER_DISTANCE_SCALES * self._scale else None
+        return dist if dist > self._extent.max_center_distance else None
 
     def _implausible(self, r: PnPResult, xyz: np.ndarray) -> str:
         """Why a RANSAC pose cannot be trusted given the scene's size, or "" when it can."""
         dist = self._too_far(r.cam_from_world)
         if dist:
-            return f"implausible pose: camera {dist:.1f} m from the scene centre (scene radius about {self._scale:.1f} m)"
+            e = self._extent
+            return (f"implausible pose: camera {e.length(dist)} from the scene centre (at most "
+                    f"{e.length(e.max_center_distance)}: the scene's radius is about {e.length(e.scale)}, its training "
+                    f"cameras within {e.length(e.camera_radius)})")
         spread, _ = inlier_spread(xyz[r.inlier_mask], r.cam_from_world)
         if spread < MIN_SPREAD_SCALES * self._scale:
             # a model that predicts nearly one point everywhere lets RANSAC park the camera right next to it
-            return (f"implausible pose: the {r.num_inliers} inlier points span only {100 * spread:.1f} cm "
-                    f"(scene radius about {self._scale:.1f} m)")
+            return (f"implausible pose: the {r.num_inliers} inlier points span only {self._extent.length(spread)} "
+                    f"(the scene's radius is about {self._extent.length(self._scale)})")
         return ""
 
 

@@ -19,8 +19,10 @@ import numpy as np
 from sceneloc.geometry import pose_error
 from sceneloc.localization.localizer import Localizer
 
-# a view is right within 5 cm / 5 degrees (metric scenes) or 1% of the camera spread / 5 degrees (SfM units)
-RIGHT_T_M, RIGHT_R_DEG, RIGHT_T_SPREAD = 0.05, 5.0, 0.01
+# a view is right within 5 cm / 5 degrees (metric scenes) or 1% of the camera spread / 5 degrees (SfM units); in
+# a metric scene seen from close (an object 0.65 m away) within 5% of the viewing distance where that is less, so
+# that the rule holds for an object as for a room (1.5 m: 5 cm) and a street (docs/experiments/2026-12-21_rules-beyond-rooms.md)
+RIGHT_T_M, RIGHT_R_DEG, RIGHT_T_SPREAD, RIGHT_T_VIEW_DISTANCE = 0.05, 5.0, 0.01, 0.05
 # every held-out view within 5 cm / 5 deg and their median within this share of the thresholds: done
 CONVERGED_SHARE = 0.3
 # ... and the network alone right on at least this share of them: after 2 minutes on the default room the
@@ -29,6 +31,12 @@ CONVERGED_SHARE = 0.3
 CONVERGED_NETWORK_SHARE = 0.5
 PLATEAU_GAIN = 0.8  # a cycle whose median translation error is not below this share of the last one's: a plateau
 MIN_VIEWS_TO_HOLD_OUT = 12  # scenes with fewer training views train one cycle (nothing to spare)
+# Video: neighbouring views are near-duplicates, so a single held-out frame between two training frames is far
+# easier than a query from another stretch of the video. Where consecutive training views step less than this
+# (median; translation as a share of the viewing distance, rotation in degrees), views are held out as two whole
+# stretches, each of at least STRETCH_SHARE of the views; only ``wanted`` of them are localized.
+VIDEO_STEP_SHARE, VIDEO_STEP_DEG = 0.05, 8.0
+STRETCH_SHARE = 1 / 24
 
 
 def validation_count(n_views: int, wanted: int) -> int:
@@ -45,6 +53,35 @@ def validation_views(names: list[str], wanted: int) -> list[str]:
         return []
     idx = np.linspace(0, len(names) - 1, k + 2)[1:-1].round().astype(int)
     return [names[i] for i in idx]
+
+
+def is_video(cam_from_world: np.ndarray, view_distance: float) -> bool:
+    """Whether consecutive views (in the given order) are steps of one moving camera: near-duplicates."""
+    if len(cam_from_world) < 3:
+        return False
+    steps = [pose_error(a, b) for a, b in zip(cam_from_world[:-1], cam_from_world[1:])]
+    dt, dr = np.median(np.array(steps), 0)
+    return bool(dt <= VIDEO_STEP_SHARE * view_distance and math.degrees(dr) <= VIDEO_STEP_DEG)
+
+
+def held_out_stretches(names: list[str], wanted: int) -> tuple[list[str], list[str]]:
+    """Video: (the views to validate on, every view of their two stretches, all left out of training).
+
+    Two stretches centred at a third and two thirds of the video, each of at least :data:`STRETCH_SHARE` of the
+    views; the validated views are spread evenly within them, so most are several frames from any training view,
+    as a query from another part of the video is."""
+    k = validation_count(len(names), wanted)
+    if not k:
+        return [], []
+    n = len(names)
+    length = max(int(math.ceil(k / 2)), int(math.ceil(STRETCH_SHARE * n)))
+    validate_idx, stretch_idx = [], []
+    for centre, count in ((n / 3, k // 2), (2 * n / 3, k - k // 2)):
+        first = int(np.clip(round(centre - length / 2), 0, n - length))
+        block = list(range(first, first + length))
+        stretch_idx += block
+        validate_idx += [block[i] for i in np.linspace(0, length - 1, count + 2)[1:-1].round().astype(int)]
+    return [names[i] for i in validate_idx], [names[i] for i in stretch_idx]
 
 
 def cycle_minutes(cycle: int, first: float, cap: float, done: float) -> float:
@@ -64,26 +101,28 @@ class Validation:
     median_t: float  # metres (or SfM units)
     median_r_deg: float
     threshold_t: float
+    metric: bool = True  # threshold_t in metres (else a share of the camera spread, SfM units)
 
     def to_meta(self) -> dict:
         return {"minutes": round(self.minutes, 2), "right": self.right, "right_network": self.right_network,
                 "views": self.views, "median_t": _finite(self.median_t), "median_r_deg": _finite(self.median_r_deg),
-                "threshold_t": self.threshold_t}
+                "threshold_t": self.threshold_t, "metric": self.metric}
 
 
 def _finite(x: float) -> float | None:
     return round(float(x), 5) if math.isfinite(x) else None
 
 
-def threshold_t(metric: bool, world_from_cam: np.ndarray) -> float:
-    """The translation threshold: 5 cm in a metric scene, else 1% of the training cameras' spread (RMS)."""
+def threshold_t(metric: bool, world_from_cam: np.ndarray, view_distance: float | None = None) -> float:
+    """The translation threshold: 5 cm in a metric scene (5% of ``view_distance``, the median camera-to-scene
+    distance, where that is less), else 1% of the training cameras' spread (RMS)."""
     if metric:
-        return RIGHT_T_M
+        return RIGHT_T_M if view_distance is None else min(RIGHT_T_M, RIGHT_T_VIEW_DISTANCE * view_distance)
     c = world_from_cam[:, :3, 3]
     return RIGHT_T_SPREAD * float(np.sqrt(np.mean(np.sum((c - c.mean(0)) ** 2, 1))))
 
 
-def validate(model_path: Path, views, device: str, minutes: float, thr_t: float) -> Validation:
+def validate(model_path: Path, views, device: str, minutes: float, thr_t: float, metric: bool = True) -> Validation:
     """Localize the held-out ``views`` (``training.keyframes.View``) with the model file and score them."""
     errors = {}
     for refine in ("auto", "none"):
@@ -103,7 +142,7 @@ def validate(model_path: Path, views, device: str, minutes: float, thr_t: float)
 
     e = errors["auto"]
     return Validation(minutes, right(e), right(errors["none"]), len(views), float(np.median(e[:, 0])),
-                      float(np.median(e[:, 1])), thr_t)
+                      float(np.median(e[:, 1])), thr_t, metric)
 
 
 def stop_reason(history: list[Validation], done: float, cap: float) -> str:
@@ -130,5 +169,5 @@ def stop_reason(history: list[Validation], done: float, cap: float) -> str:
 def _fmt_t(v: Validation) -> str:
     if not math.isfinite(v.median_t):
         return "inf"
-    return f"{100 * v.median_t:.1f} cm" if v.threshold_t == RIGHT_T_M else f"{v.median_t / v.threshold_t:.2f}% of spread"
+    return f"{100 * v.median_t:.1f} cm" if v.metric else f"{v.median_t / v.threshold_t:.2f}% of spread"
 

@@ -32,7 +32,16 @@ from sceneloc.network.keyframes import Keyframes
 from sceneloc.network.model import OUTPUT_STRIDE, SceneCoordNet, arch_kwargs, encoder_arch, fuse_conv_bn, normalise_gray
 from sceneloc.network.model_file import save_model
 from sceneloc.runtime import autocast, cpu_has_fast_bf16, numpy_without_hugepages, pick_device
-from sceneloc.training.auto import Validation, cycle_minutes, stop_reason, threshold_t, validate, validation_views
+from sceneloc.training.auto import (
+    Validation,
+    cycle_minutes,
+    held_out_stretches,
+    is_video,
+    stop_reason,
+    threshold_t,
+    validate,
+    validation_views,
+)
 from sceneloc.training.batches import make_batch
 from sceneloc.training.buffer import build_buffer, head_flat
 from sceneloc.training.config import TrainConfig, fill_speed_defaults
@@ -68,6 +77,23 @@ def _scene_normalisation(ts: TrainingSet) -> tuple[np.ndarray, float]:
         return c, float(max(1.0, np.linalg.norm(ts.centers - c, axis=1).mean() + 1.0))
     c = np.median(pts, 0)
     return c, float(np.linalg.norm(pts - c, axis=1).mean())
+
+
+def _scene_extent(ts: TrainingSet, center: np.ndarray, view_distance: float, metric: bool) -> dict:
+    """How far the training cameras stand from the scene's centre and from what they see: the sizes the
+    localizer's rules compare with (an object's cameras stand many of its radii away, a room's inside it)."""
+    radius = np.linalg.norm(ts.centers - center, axis=1)
+    return {"camera_radius": float(radius.max()) if len(radius) else 0.0, "view_distance": float(view_distance),
+            "metric": bool(metric)}
+
+
+def _held_out(ts: TrainingSet, left_out: set[str], wanted: int, view_distance: float) -> tuple[list[str], list[str]]:
+    """(views to validate on, more views left out with them): whole stretches of a video, else single views."""
+    keep = [i for i, n in enumerate(ts.names) if n not in left_out]
+    names = [ts.names[i] for i in keep]
+    if is_video(ts.cam_from_world[keep], view_distance):
+        return held_out_stretches(names, wanted)
+    return validation_views(names, wanted), []
 
 
 def checkpoint_path(model_path: Path) -> Path:
@@ -144,17 +170,20 @@ def _train(scene, model_path, minutes, iterations, supervision, device, resume, 
             _say(progress, f"train: leaving out {e['name']}: {e['reason']}")
     left_out = {e["name"] for e in view_check.excluded} if view_check else set()
     auto = cfg.minutes == "auto"
-    held_out = validation_views([n for n in ts.names if n not in left_out], cfg.validation_views) if auto else []
-    held_out_views, thr_t = [], 0.0
+    view_distance = ts.typical_depth()
+    held_out, stretches = _held_out(ts, left_out, cfg.validation_views, view_distance) if auto else ([], [])
+    held_out_views, thr_t, metric = [], 0.0, True
     if held_out:
         found = training_views(scene, use_depth=False)
         by_name = {v.name: v for v in (found[0] if found else [])}
         held_out_views = [by_name[n] for n in held_out if n in by_name]
         held_out = [v.name for v in held_out_views]
-        thr_t = threshold_t(not found[1], np.array([v.world_from_cam for v in held_out_views]))
-    left_out |= set(held_out)
+        metric = not found[1]
+        thr_t = threshold_t(metric, np.array([v.world_from_cam for v in held_out_views]), view_distance)
+    left_out |= set(held_out) | set(stretches)
     ts = without_views(ts, left_out)
     center, scale = _scene_normalisation(ts)
+    extent = _scene_extent(ts, center, view_distance, metric)
     net = SceneCoordNet(center=center, scale=scale, **arch_kwargs(arch))
     if cfg.encoder in FROM_PRETRAINED:
         net.encoder.load_state_dict(encoder.state_dict())
@@ -225,10 +254,10 @@ def _train(scene, model_path, minutes, iterations, supervision, device, resume, 
             stop = f"one cycle of {done:g} minutes: too few training views to hold some out"
             break
         meta = _meta(cfg, arch, scene, ts, center, scale, warmup, state, recent, dev, W, H, view_check, held_out,
-                     history, "")
+                     history, "", extent, stretches)
         trial = model_path.with_name(model_path.name + ".validate.pt")
         save_model(trial, net.eval(), meta, keyframes=keyframes)
-        history.append(validate(trial, held_out_views, str(dev), done, thr_t))
+        history.append(validate(trial, held_out_views, str(dev), done, thr_t, metric))
         trial.unlink(missing_ok=True)
         state["validation"] = [dataclasses.asdict(v) for v in history]
         v = history[-1]
@@ -242,7 +271,7 @@ def _train(scene, model_path, minutes, iterations, supervision, device, resume, 
                      cycle_minutes=state["cycle_minutes"], validation=state["validation"])
         state = fresh
     meta = _meta(cfg, arch, scene, ts, center, scale, warmup, state, recent, dev, W, H, view_check, held_out, history,
-                 stop)
+                 stop, extent, stretches)
     if not encoder_final:  # no head phase ran last (head_fraction 0)
         keyframes, keyframe_s = _build_keyframes(scene, net, ts, cfg, progress, exclude=left_out)
     if keyframes is not None:
@@ -258,10 +287,11 @@ def _train(scene, model_path, minutes, iterations, supervision, device, resume, 
 
 def _meta(cfg: TrainConfig, arch: dict, scene, ts: TrainingSet, center, scale: float, warmup: float, state: dict,
           recent: dict, dev, W: int, H: int, view_check: ViewCheck | None, held_out: list[str],
-          history: list[Validation], stop: str) -> dict:
+          history: list[Validation], stop: str, extent: dict, stretches: list[str]) -> dict:
     """The model file's metadata (docs/formats/model_file.md)."""
     meta = {"arch": arch, "sceneloc_version": __version__, "scene": str(Path(scene).resolve()),
             "train_size": [W, H], "K": ts.reference_K().tolist(), "center": center.tolist(), "scale": scale,
+            "extent": extent,
             "supervision": ts.supervision,
             "training": {"iterations": state["step"], "seconds": round(state["elapsed"], 1), "batch": cfg.batch,
                          "crop": cfg.crop, "head_fraction": cfg.head_fraction, "head_warmup": warmup, "head_batch": cfg.head_batch,
@@ -280,7 +310,8 @@ def _meta(cfg: TrainConfig, arch: dict, scene, ts: TrainingSet, center, scale: f
     if view_check is not None:  # the views left out because their poses disagree with their neighbours'
         meta["training"]["view_check"] = view_check.to_meta()
     if cfg.minutes == "auto":
-        meta["training"]["auto"] = {"held_out": held_out, "cycle_minutes": state["cycle_minutes"],
+        meta["training"]["auto"] = {"held_out": held_out, "held_out_stretches": stretches,
+                                    "cycle_minutes": state["cycle_minutes"],
                                     "validation": [v.to_meta() for v in history], "stop": stop}
     return meta
 

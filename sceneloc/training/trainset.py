@@ -106,10 +106,19 @@ class TrainingSet:
         return self._sample_targets(n)[0] if self.supervision != "none" else np.zeros((0, 3))
 
     def typical_depth(self) -> float:
-        """Median target depth; 2 m (a room) without 3D targets."""
+        """Median target depth (camera to the scene point it sees); 2 m (a room) without 3D targets."""
         if self.supervision == "none":
             return 2.0
-        d = self._sample_targets(5000)[1]
+        if self.supervision == "sfm":
+            # SfM points cover a few cells of a view: random pixels miss them (8 Strecha views gave under 50
+            # hits in 5000), so take every cell that holds one
+            frame, vi, ui = np.nonzero(self.sparse_id >= 0)
+            xyz = self.sparse_xyz[frame, vi, ui].astype(np.float64)
+            z_row = self.cam_from_world[frame, 2, :]
+            d = np.einsum("nj,nj->n", z_row[:, :3], xyz) + z_row[:, 3]
+        else:
+            d = self._sample_targets(5000)[1]
+        d = d[np.isfinite(d) & (d > 0)]
         return float(np.median(d)) if len(d) >= 50 else 2.0
 
 

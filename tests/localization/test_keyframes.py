@@ -265,10 +265,9 @@ def test_trained_model_keeps_keyframes_and_localizes_with_them(tmp_path, kf_scen
     r = none.localize(scene.test[0].color_path)
     assert r.refinement == "" and (r.time_ms_keyframes > 0) == r.ok  # the keyframes check an ok network pose
     # ... and contradict a network pose 0.5 m off, not one 1 cm off (the keyframes find the true pose either way)
-    from sceneloc.localization.trust import CHECK_MAX_SHIFT_SCALES
     from sceneloc.network.predict import predict_query
 
-    assert 0.5 > CHECK_MAX_SHIFT_SCALES * none._scale > 0.01
+    assert 0.5 > none._extent.check_max_shift > 0.01
     rgb = scene.load_color(f)
     _, _, gem_c = predict_query(none.model, rgb, scene.K, descriptor=True)
     for t_m, deg, agree in ((0.5, 20.0, False), (0.01, 0.5, True)):

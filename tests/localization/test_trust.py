@@ -2,10 +2,11 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from sceneloc.geometry import make_rigid
 from sceneloc.localization import trust
-from sceneloc.localization.trust import disagrees, untrusted
+from sceneloc.localization.trust import SceneExtent, disagrees, untrusted
 
 
 def test_a_keyframe_pose_needs_the_networks_cells_to_agree():
@@ -23,10 +24,35 @@ def test_a_network_pose_needs_a_larger_share_when_keyframes_did_not_confirm_it()
 
 
 def test_refine_none_the_keyframes_pose_must_land_near_the_networks():
-    """The keyframes' pose within 5% of the scene radius and 10 degrees of the network's, or the pose is turned down."""
+    """The keyframes' pose within 7% of the viewing distance (at most 10 cm) and 10 degrees of the network's, or
+    the pose is turned down."""
     net = np.eye(4)
     c, s = np.cos(np.radians(12.0)), np.sin(np.radians(12.0))
     turned = make_rigid(np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]]), np.zeros(3))
-    assert disagrees(net, make_rigid(np.eye(3), np.array([0.08, 0, 0])), scale=2.0) == ""  # 8 cm of 10
-    assert disagrees(net, make_rigid(np.eye(3), np.array([0.15, 0, 0])), scale=2.0).startswith("unconfirmed")
-    assert disagrees(net, turned, scale=2.0).startswith("unconfirmed")  # 12 degrees
+    room = SceneExtent(scale=2.0, camera_radius=1.0, view_distance=1.5)  # 7% of 1.5 m: 10.5 cm, capped at 10
+    assert room.check_max_shift == pytest.approx(0.10)
+    assert disagrees(net, make_rigid(np.eye(3), np.array([0.08, 0, 0])), room) == ""  # 8 cm of 10
+    assert disagrees(net, make_rigid(np.eye(3), np.array([0.15, 0, 0])), room).startswith("unconfirmed")
+    assert disagrees(net, turned, room).startswith("unconfirmed")  # 12 degrees
+    # an object 7 cm across seen from 0.65 m: its radius (3.4 cm) would allow 1.7 mm; 7% of the viewing distance 4.55 cm
+    dino = SceneExtent(scale=0.034, camera_radius=0.66, view_distance=0.65)
+    assert disagrees(net, make_rigid(np.eye(3), np.array([0.03, 0, 0])), dino) == ""
+    why = disagrees(net, make_rigid(np.eye(3), np.array([0.06, 0, 0])), dino)
+    assert why.startswith("unconfirmed") and "6.0 cm" in why and "4.6 cm" in why  # legible units
+    # SfM units: no metric cap
+    sfm = SceneExtent(scale=2.0, camera_radius=1.0, view_distance=10.0, metric=False)
+    assert disagrees(net, make_rigid(np.eye(3), np.array([0.5, 0, 0])), sfm) == ""
+
+
+def test_the_scene_extent_takes_the_cameras_and_the_viewing_distance():
+    """An object's cameras stand many of its radii away: the far rule and the prior gate follow the cameras."""
+    room = SceneExtent(scale=2.13, camera_radius=0.94, view_distance=1.48)
+    assert room.max_center_distance == pytest.approx(21.3)  # 10 radii, as before
+    assert room.prior_max_shift == pytest.approx(0.25 * 2.13)
+    dino = SceneExtent(scale=0.034, camera_radius=0.66, view_distance=0.65)
+    assert dino.max_center_distance == pytest.approx(1.98)  # 3 x the farthest training camera, not 0.34 m
+    assert dino.prior_max_shift == pytest.approx(0.25 * 0.65)
+    old = SceneExtent.from_meta({"scale": 2.0})  # a model file without the extent: the room rules it had
+    assert old.max_center_distance == pytest.approx(20.0) and old.check_max_shift == pytest.approx(0.10)
+    assert SceneExtent.from_meta({"scale": 0.03, "extent": {"camera_radius": 0.6, "view_distance": 0.6,
+                                                            "metric": True}}).max_center_distance == pytest.approx(1.8)

@@ -35,6 +35,40 @@ def test_held_out_views_are_few_spread_and_none_in_small_scenes():
     assert validation_views(names[:11], 8) == []
 
 
+def _ring(n: int, radius: float, turns: float = 1.0) -> np.ndarray:
+    """cam_from_world of ``n`` cameras on a ring, each looking at the centre."""
+    out = []
+    for a in np.linspace(0, 2 * np.pi * turns, n, endpoint=False):
+        c = radius * np.array([np.cos(a), np.sin(a), 0.0])
+        z = -c / np.linalg.norm(c)
+        x = np.cross([0.0, 0.0, 1.0], z)
+        R = np.stack([x, np.cross(z, x), z])  # rows: camera axes in the world
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = R, -R @ c
+        out.append(T)
+    return np.array(out)
+
+
+def test_video_is_told_from_photos_by_the_step_between_neighbours():
+    assert auto.is_video(_ring(600, 1.0), view_distance=1.0)  # 0.6 degrees, 1 cm a step
+    assert not auto.is_video(_ring(38, 0.65), view_distance=0.65)  # the dinosaur's ring: 9.5 degrees a step
+    assert not auto.is_video(_ring(2, 1.0), view_distance=1.0)
+
+
+def test_held_out_stretches_of_a_video_are_whole_and_validate_inside():
+    names = [f"f{i:04d}" for i in range(600)]
+    validate, stretches = auto.held_out_stretches(names, 8)
+    assert len(validate) == 8 and set(validate) <= set(stretches)
+    idx = sorted(names.index(n) for n in stretches)
+    blocks = np.split(idx, np.nonzero(np.diff(idx) > 1)[0] + 1)
+    assert len(blocks) == 2 and all(len(b) == 25 and np.all(np.diff(b) == 1) for b in blocks)  # 600 / 24
+    assert abs(np.mean(blocks[0]) - 200) <= 1 and abs(np.mean(blocks[1]) - 400) <= 1
+    # every validated view is at least 3 frames from a training frame
+    train = sorted(set(range(600)) - set(idx))
+    assert min(min(abs(names.index(v) - t) for t in train) for v in validate) >= 3
+    assert auto.held_out_stretches(names[:11], 8) == ([], [])
+
+
 def test_stop_reasons():
     # every held-out view right, with the keyframes and the network alone, well within the thresholds
     assert stop_reason([v(8, 8, 0.005)], 1.0, 10.0).startswith("converged")
@@ -53,6 +87,9 @@ def test_threshold_is_metric_or_a_share_of_the_camera_spread():
     world_from_cam[:, 0, 3] = [-2.0, -2.0, 2.0, 2.0]  # RMS distance 2 from the mean
     assert threshold_t(True, world_from_cam) == auto.RIGHT_T_M
     assert threshold_t(False, world_from_cam) == pytest.approx(0.02)
+    # an object seen from 0.65 m: 5% of that; a room seen from 1.5 m keeps 5 cm
+    assert threshold_t(True, world_from_cam, view_distance=0.65) == pytest.approx(0.0325)
+    assert threshold_t(True, world_from_cam, view_distance=1.5) == auto.RIGHT_T_M
 
 
 @pytest.mark.slow
