@@ -169,5 +169,7 @@ def stop_reason(history: list[Validation], done: float, cap: float) -> str:
 def _fmt_t(v: Validation) -> str:
     if not math.isfinite(v.median_t):
         return "inf"
-    return f"{100 * v.median_t:.1f} cm" if v.metric else f"{v.median_t / v.threshold_t:.2f}% of spread"
+    if not v.metric:
+        return f"{v.median_t / v.threshold_t:.2f}% of spread"
+    return f"{100 * v.median_t:.1f} cm" if v.median_t >= 0.01 else f"{1000 * v.median_t:.1f} mm"
 
