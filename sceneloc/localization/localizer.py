@@ -212,7 +212,7 @@ class Localizer:
         self.camera = camera or CameraOption()
         self._center = self.model.net.center.detach().cpu().numpy().reshape(3).astype(float)
         self._scale = float(self.model.net.scale)
-        self._extent = SceneExtent.from_meta(self.model.meta)
+        self._extent = SceneExtent.from_meta(self.model.meta, self._scale)
         self._scene_cache: dict = {}
 
     def localize(self, image: str | Path | np.ndarray | DecodedImage, K: np.ndarray | None = None,
@@ -266,6 +266,7 @@ class Localizer:
         thr = threshold_for_width(self.threshold_px, w)
         gray = corners = None
         t_tracking = 0.0
+        tracked = None  # the keyframes' pose near the prior, before the verdict
         if prior is not None and use_kf:
             t = time.perf_counter()
             gray, corners = self._keyframe_corners(rgb)
@@ -273,23 +274,38 @@ class Localizer:
             kr = refine_pose(self.model.keyframes, gray, K, prior, None, corners=corners)
             t_tracking = 1000 * (time.perf_counter() - t)
             if confident(kr) and not self._too_far(kr.cam_from_world) and self._near_prior(kr.cam_from_world, prior):
-                return LocalizationResult(name, "ok", "", kr.cam_from_world, w, h, K, source, threshold_px=thr,
-                                          time_ms=1000 * (time.perf_counter() - t0), refinement="keyframes",
-                                          keyframe_mode=kr.mode, keyframe_inliers=kr.num_inliers,
-                                          time_ms_keyframes=t_tracking, prior_used=True)
+                tracked = kr
         t1 = time.perf_counter()
         check = not use_kf and self.trust and self.model.keyframes is not None
+        # the network runs on the prior's path too: its cells are the evidence independent of the prior and of the
+        # keyframes the prior picked, so that a drifting session cannot confirm itself (the same verdict as below)
         xyz, uv, gem_c = predict_query(self.model, rgb, K, int8=self.precision == "int8", descriptor=use_kf or check)
         t2 = time.perf_counter()
+        if tracked is not None:
+            agreement = int(np.sum(reprojection_errors(uv, xyz, K, tracked.cam_from_world) < thr))
+            why = untrusted("keyframes", agreement, 0, len(uv), keyframes_tried=True) if self.trust else ""
+            if not why:
+                return LocalizationResult(name, "ok", "", tracked.cam_from_world, w, h, K, source, points=len(uv),
+                                          threshold_px=thr, time_ms=1000 * (time.perf_counter() - t0),
+                                          time_ms_network=1000 * (t2 - t1), refinement="keyframes",
+                                          keyframe_mode=tracked.mode, keyframe_inliers=tracked.num_inliers,
+                                          time_ms_keyframes=t_tracking, prior_used=True, network_agreement=agreement)
         if prior is not None and not use_kf:
             r = solve_from_prior(uv, xyz, K, prior, threshold_px=thr, min_inliers=self.min_inliers,
                                  min_inlier_ratio=self.min_inlier_ratio)
             if r.ok and not self._implausible(r, xyz) and self._near_prior(r.cam_from_world, prior):
                 t3 = time.perf_counter()
-                return LocalizationResult(name, "ok", "", r.cam_from_world, w, h, K, source, r.num_inliers,
-                                          r.num_points, r.median_reprojection_error_px, thr,
-                                          time_ms=1000 * (t3 - t0), time_ms_network=1000 * (t2 - t1),
-                                          time_ms_ransac=1000 * (t3 - t2), prior_used=True)
+                res = LocalizationResult(name, "ok", "", r.cam_from_world, w, h, K, source, r.num_inliers,
+                                         r.num_points, r.median_reprojection_error_px, thr,
+                                         time_ms_network=1000 * (t2 - t1), time_ms_ransac=1000 * (t3 - t2),
+                                         prior_used=True)
+                res.network_agreement = int(np.sum(reprojection_errors(uv, xyz, K, res.cam_from_world) < thr))
+                verdict = self._check_network_pose(res, rgb, gem_c) if check else None
+                why = "" if not self.trust else verdict if verdict is not None else untrusted(
+                    "", res.network_agreement, res.inliers, res.points, keyframes_tried=check)
+                if not why:
+                    res.time_ms = 1000 * (time.perf_counter() - t0)
+                    return res
             # the failed try counts as RANSAC time (t2 stays where the network ended)
         # with keyframes the network's pose is only their prior: its LM rounds (2 ms) are skipped and its robust
         # polish (7 ms) waits until they fail

@@ -58,8 +58,9 @@ class SceneExtent:
     metric: bool = True
 
     @classmethod
-    def from_meta(cls, meta: dict) -> SceneExtent:
-        scale = float(meta["scale"])
+    def from_meta(cls, meta: dict, scale: float) -> SceneExtent:
+        """From a model file's metadata and its network's ``scale``."""
+        scale = float(scale)
         e = meta.get("extent") or {}
         return cls(scale, float(e.get("camera_radius", 0.0)), float(e.get("view_distance", scale)),
                    bool(e.get("metric", True)))

@@ -1,5 +1,5 @@
 """Tracking (sceneloc/localization/tracking.py) and motion priors in the localizer: the prediction, the keyframe
-path that skips the network, the network path that skips RANSAC, and the fallback where a prior disagrees."""
+path that skips RANSAC and retrieval, the network path that skips RANSAC, and the fallback where a prior disagrees."""
 import json
 from pathlib import Path
 
@@ -88,7 +88,7 @@ def test_a_prior_that_keeps_disagreeing_is_tried_less_often():
     assert loc.priors == [False, True, True, False, True, True]
 
 
-def test_keyframe_model_tracks_a_sequence_without_the_network(kf_model, video, tmp_path):
+def test_keyframe_model_tracks_a_sequence_from_the_keyframes_near_the_prior(kf_model, video, tmp_path):
     folder, gt = video
     # the tracking mechanics with this briefly trained model's keyframes, before the trust rules (its network does
     # not agree with them yet: sceneloc/localization/trust.py)
@@ -103,8 +103,9 @@ def test_keyframe_model_tracks_a_sequence_without_the_network(kf_model, video, t
         dt, dr = pose_error(r.cam_from_world, T)
         assert dt < 0.01 and np.degrees(dr) < 0.5, (q.name, dt, np.degrees(dr))  # keyframes lifted with depth
         if r.prior_used:
-            # the keyframes near the prior decided: the network never ran
-            assert r.points == 0 and r.time_ms_network == 0 and r.refinement == "keyframes"
+            # the keyframes near the prior gave the pose, and the network's cells were counted against it (the
+            # verdict's independent evidence), without RANSAC or retrieval
+            assert r.points > 0 and r.time_ms_network > 0 and r.time_ms_ransac == 0 and r.refinement == "keyframes"
             assert r.keyframe_mode == "prior" and not r.fallback
 
     # the same offline through the CLI
@@ -127,7 +128,12 @@ def test_a_disagreeing_prior_falls_back_to_full_relocalization(kf_scene, kf_mode
     assert wrong.status == plain.status and wrong.keyframe_mode == plain.keyframe_mode
     if plain.ok:  # the same computation as without a prior
         assert np.allclose(wrong.cam_from_world, plain.cam_from_world, atol=1e-9)
+    # this untrained network agrees with no keyframe pose, so the verdict refuses a pose from a prior near the truth
     near = loc.localize(f.color_path, prior_cam_from_world=_moved(f.cam_from_world, 0.03, 2.0))
+    assert not near.ok and not near.prior_used and near.fallback and "unconfirmed" in near.reason
+    # ... which the keyframes near that prior give, before the verdict
+    near = Localizer(kf_model, device="cpu", trust=False).localize(
+        f.color_path, prior_cam_from_world=_moved(f.cam_from_world, 0.03, 2.0))
     assert near.prior_used and not near.fallback
     dt, dr = pose_error(near.cam_from_world, f.cam_from_world)
     assert dt < 0.01 and np.degrees(dr) < 0.5

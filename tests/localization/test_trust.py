@@ -52,7 +52,7 @@ def test_the_scene_extent_takes_the_cameras_and_the_viewing_distance():
     dino = SceneExtent(scale=0.034, camera_radius=0.66, view_distance=0.65)
     assert dino.max_center_distance == pytest.approx(1.98)  # 3 x the farthest training camera, not 0.34 m
     assert dino.prior_max_shift == pytest.approx(0.25 * 0.65)
-    old = SceneExtent.from_meta({"scale": 2.0})  # a model file without the extent: the room rules it had
+    old = SceneExtent.from_meta({}, 2.0)  # a model file without the extent: the room rules it had
     assert old.max_center_distance == pytest.approx(20.0) and old.check_max_shift == pytest.approx(0.10)
-    assert SceneExtent.from_meta({"scale": 0.03, "extent": {"camera_radius": 0.6, "view_distance": 0.6,
-                                                            "metric": True}}).max_center_distance == pytest.approx(1.8)
+    assert SceneExtent.from_meta({"extent": {"camera_radius": 0.6, "view_distance": 0.6, "metric": True}},
+                                 0.03).max_center_distance == pytest.approx(1.8)
