@@ -140,6 +140,33 @@ def backproject_depth(depth_hw: np.ndarray, K: np.ndarray, world_from_cam: np.nd
     return X
 
 
+
+def undistorted_pinhole(model: str, width: int, height: int, params) -> pycolmap.Camera:
+    """The pinhole camera COLMAP undistorts a lens into (``pycolmap.undistort_camera``, default options, as
+    ``sceneloc map`` undistorts its images): its own size and principal point."""
+    cam = pycolmap.Camera(model=model, width=width, height=height, params=[float(v) for v in params])
+    return pycolmap.undistort_camera(pycolmap.UndistortCameraOptions(), cam)
+
+
+def undistortion_maps(model: str, width: int, height: int, params) -> tuple[pycolmap.Camera, np.ndarray, np.ndarray]:
+    """(pinhole camera, map_x, map_y): for each pixel of the undistorted image, where it lies in the lens's image,
+    as float32 ``cv2.remap`` tables (OpenCV indices: pixel centres at integers). One place for this arithmetic, so
+    that a scene reader and the localizer's map lens undistort alike."""
+    cam = pycolmap.Camera(model=model, width=width, height=height, params=[float(v) for v in params])
+    pin = undistorted_pinhole(model, width, height, params)
+    w, h = int(pin.width), int(pin.height)
+    u, v = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)  # COLMAP: pixel centres at +0.5
+    rays = np.c_[pin.cam_from_img(np.c_[u.ravel(), v.ravel()]), np.ones(u.size)]
+    src = cam.img_from_cam(rays, check_cheirality=False) - 0.5  # OpenCV: pixel centres at integers
+    return pin, src[:, 0].reshape(h, w).astype(np.float32), src[:, 1].reshape(h, w).astype(np.float32)
+
+
+def interpolate_world_from_cam(world_from_cam_a: np.ndarray, world_from_cam_b: np.ndarray, alpha: float) -> np.ndarray:
+    """The pose a fraction ``alpha`` of the way from a to b: the camera centre linearly, the rotation by slerp
+    (pycolmap's ``interpolate_camera_poses`` on world_from_cam, whose translation is the centre)."""
+    a, b = to_rigid3d(world_from_cam_a), to_rigid3d(world_from_cam_b)
+    return from_rigid3d(pycolmap.interpolate_camera_poses(a, b, float(alpha)))
+
 def pose_error(cam_from_world_est: np.ndarray, cam_from_world_gt: np.ndarray) -> tuple[float, float]:
     """(camera-centre distance in metres, rotation angle in radians) between two poses."""
     dt = float(np.linalg.norm(camera_center(cam_from_world_est) - camera_center(cam_from_world_gt)))

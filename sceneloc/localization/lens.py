@@ -19,6 +19,7 @@ import cv2
 import numpy as np
 import pycolmap
 
+from sceneloc.geometry import undistorted_pinhole, undistortion_maps
 from sceneloc.mapping.sfm import UNDISTORTED_MODELS
 
 LENS_MODES = ("auto", "map", "none")  # Localizer(lens=...), ``sceneloc localize --camera``
@@ -51,7 +52,7 @@ class MapCamera:
         cam = pycolmap.Camera(model=self.model, width=self.width, height=self.height, params=self.params)
         if not self.distorted:
             return cam, cam
-        return cam, pycolmap.undistort_camera(pycolmap.UndistortCameraOptions(), cam)
+        return cam, undistorted_pinhole(self.model, self.width, self.height, self.params)
 
     @property
     def K(self) -> np.ndarray:
@@ -68,13 +69,8 @@ class MapCamera:
         if not self.distorted:
             return rgb
         if self._tables is None:
-            cam, pin = self.cameras
-            w, h = self.undistorted_size
-            u, v = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)  # COLMAP: pixel centres at +0.5
-            rays = np.c_[pin.cam_from_img(np.c_[u.ravel(), v.ravel()]), np.ones(u.size)]
-            src = cam.img_from_cam(rays, check_cheirality=False) - 0.5  # OpenCV: pixel centres at integers
-            self._tables = cv2.convertMaps(src[:, 0].reshape(h, w).astype(np.float32),
-                                           src[:, 1].reshape(h, w).astype(np.float32), cv2.CV_16SC2)
+            _, map_x, map_y = undistortion_maps(self.model, self.width, self.height, self.params)
+            self._tables = cv2.convertMaps(map_x, map_y, cv2.CV_16SC2)
         return cv2.remap(rgb, *self._tables, interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
 
 

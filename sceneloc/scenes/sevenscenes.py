@@ -31,6 +31,7 @@ class Frame:
     color_path: Path
     world_from_cam: np.ndarray
     depth_path: Path | None = None
+    timestamp: float | None = None  # seconds, where the layout has them (TUM RGB-D)
 
     @property
     def cam_from_world(self) -> np.ndarray:
@@ -81,6 +82,11 @@ class Scene:
         if self.depth_registered:
             return depth
         return register_depth(depth, self.depth_K, self.K, self.width, self.height)
+
+    def lenses(self) -> list[dict]:
+        """Lenses that :meth:`load_color` undistorts raw images of, as a model file's ``meta["cameras"]`` records
+        them (queries from such a camera are then undistorted alike); none for pinhole layouts."""
+        return []
 
     def summary(self) -> dict:
         return {
