@@ -12,8 +12,9 @@ from sceneloc.benchmark.methods import MethodRun
 from sceneloc.benchmark.metrics import BUCKETS, json_safe
 from sceneloc.benchmark.plots import cumulative_plot, horizontal_axes, top_view, write_png
 from sceneloc.files import write_text_atomic
-from sceneloc.geometry import camera_center, quat_wxyz_from_matrix
+from sceneloc.geometry import camera_center, invert_rigid, quat_wxyz_from_matrix
 from sceneloc.scenes.sevenscenes import Scene
+from sceneloc.scenes.tum import format_tum_line
 
 # BGR, fixed across plots: blue, light blue (the same model's network alone), orange
 METHOD_COLOURS = {"sceneloc": (200, 90, 20), "sceneloc_network": (235, 190, 130), "sift": (30, 120, 230)}
@@ -35,6 +36,10 @@ def write_method_files(out: Path, scene: Scene, run: MethodRun, t_m: np.ndarray,
     lines = [format_pose_line(frame_file_name(scene, f), T)
              for f, T in zip(scene.test, run.cam_from_world) if T is not None]
     write_text_atomic(out / f"poses_{scene.name}_{run.method}.txt", "".join(line + "\n" for line in lines))
+    if scene.test and all(f.timestamp is not None for f in scene.test):  # TUM RGB-D: the trajectory, as evo reads it
+        tum = [format_tum_line(f.timestamp, invert_rigid(T)) for f, T in zip(scene.test, run.cam_from_world)
+               if T is not None]
+        write_text_atomic(out / f"poses_{scene.name}_{run.method}.tum.txt", "".join(line + "\n" for line in tum))
     rows = ["name,status,t_err_m,r_err_deg,query_ms"]
     for f, T, t, r, ms in zip(scene.test, run.cam_from_world, t_m, r_deg, run.query_ms):
         ok = T is not None
@@ -104,6 +109,13 @@ def report_markdown(report: dict) -> str:
     for method, e in report["average"].items():
         n = len(report["scenes"])
         lines.append(row(f"**average ({n} scene{'s' if n != 1 else ''})**", method, e))
+    for scene, split in (cfg.get("splits") or {}).items():
+        blocks = "; ".join(f"frames {b['first']}-{b['last']} ({b['t_first']:.3f}-{b['t_last']:.3f} s)"
+                           for b in split.get("test_blocks", []))
+        named = ", ".join(split.get("test_sequences", []))
+        lines += ["", f"Split of {scene}: {split['rule']}" + (f"; test {blocks}" if blocks else "")
+                  + (f"; test sequences {named}" if named else "")
+                  + f" ({split['train_frames']} train / {split['test_frames']} test frames)."]
     if report.get("failed_scenes"):
         lines += ["", "Failed scenes (not in the averages):"] + [f"- {k}: {v}" for k, v in report["failed_scenes"].items()]
     if (report["config"].get("cluster") or {}).get("address"):

@@ -159,6 +159,9 @@ def record_scene(out: Path, report: dict, outcome: SceneOutcome) -> None:
     report["notes"] += outcome.notes
     if outcome.sift_map is not None:
         report["config"]["sift_map"][scene.name] = outcome.sift_map
+    split = scene.summary().get("split")
+    if split:  # a split made by a rule (TUM RGB-D time blocks): written down with the results
+        report["config"].setdefault("splits", {})[scene.name] = split
     errors = {}
     report["scenes"][scene.name] = {}
     gt = [f.cam_from_world for f in scene.test]

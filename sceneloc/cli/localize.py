@@ -24,7 +24,7 @@ from sceneloc.localization.localizer import (
     LocalizationResult,
     Localizer,
 )
-from sceneloc.localization.output import selection_json, table, to_json, txt_lines
+from sceneloc.localization.output import query_timestamps, selection_json, table, to_json, tum_lines, txt_lines
 from sceneloc.localization.queries import CameraOption, gather_queries, parse_intrinsics
 from sceneloc.localization.selection import DEFAULT_TOP_K, SceneSelector
 from sceneloc.localization.tracking import localize_sequence
@@ -52,7 +52,9 @@ def add_parser(sub) -> None:
                         "size (without --focal/--intrinsics) as the training images were; map = require it; "
                         "none = take every image as a pinhole image")
     p.add_argument("--out", help="output file (written atomically); without it a table is printed")
-    p.add_argument("--format", choices=["json", "txt"], help="output format (default: from --out's suffix, else json)")
+    p.add_argument("--format", choices=["json", "txt", "tum"],
+                   help="output format (default: from --out's suffix, else json); tum = 'timestamp tx ty tz qx qy qz "
+                        "qw' camera-to-world lines (TUM RGB-D, evo), timestamps from TUM frames or numeric file names")
     p.add_argument("--threshold", type=float, default=DEFAULT_THRESHOLD_PX,
                    help="RANSAC inlier threshold in pixels at 640-pixel image width (scaled to each image)")
     p.add_argument("--iterations", type=int, default=None, help="maximum RANSAC iterations (default 1000)")
@@ -101,6 +103,7 @@ def run(args) -> int:
     camera = CameraOption(focal=args.focal, K=K, dist=dist)
     fmt = args.format or ("txt" if args.out and args.out.lower().endswith(".txt") else "json")
     queries = gather_queries(args.images)
+    timestamps = query_timestamps(queries) if fmt == "tum" else None
     if not 0 <= args.min_inlier_ratio < 1:
         raise InputError(f"--min-inlier-ratio {args.min_inlier_ratio:g}: must be in [0, 1)")
     options = dict(device=args.device, threshold_px=args.threshold, iterations=args.iterations,
@@ -113,7 +116,7 @@ def run(args) -> int:
         if Path(args.model).is_dir():
             if args.sequence:
                 raise InputError("--sequence: give one scene's model file, not a folder of models")
-            return _run_selection(args, queries, options, fmt, show)
+            return _run_selection(args, queries, options, fmt, show, timestamps)
         loc = Localizer(args.model, **options)
         bar = tqdm(queries, desc="localize", unit="img", disable=not show)
         results = list(localize_sequence(loc, bar) if args.sequence else
@@ -123,13 +126,15 @@ def run(args) -> int:
     n_ok = sum(r.ok for r in results)
     if args.out:
         text = json.dumps({**to_json(results, *settings), **extra}, indent=1) + "\n" if fmt == "json" else \
-            "".join(line + "\n" for line in txt_lines(results))
+            "".join(line + "\n" for line in (tum_lines(results, timestamps) if fmt == "tum" else txt_lines(results)))
         write_text_atomic(args.out, text)
         print(f"localized {n_ok}/{len(results)} images -> {args.out}")
     elif args.format == "json":
         print(json.dumps({**to_json(results, *settings), **extra}, indent=1))
     elif args.format == "txt":
         print("\n".join(txt_lines(results)))
+    elif args.format == "tum":
+        print("\n".join(tum_lines(results, timestamps)))
     else:
         print(table(results))
         print(f"localized {n_ok}/{len(results)} images")
@@ -179,7 +184,7 @@ def _on_server(args, queries, show: bool) -> tuple[list[LocalizationResult], tup
     return results, tuple(meta.values())
 
 
-def _run_selection(args, queries, options: dict, fmt: str, show: bool) -> int:
+def _run_selection(args, queries, options: dict, fmt: str, show: bool, timestamps: list[float] | None) -> int:
     selector = SceneSelector(args.model, top_k=args.top_scenes, **options)
     selections = [selector.localize(q.path, name=q.name, query=q)
                   for q in tqdm(queries, desc="localize", unit="img", disable=not show)]
@@ -193,12 +198,13 @@ def _run_selection(args, queries, options: dict, fmt: str, show: bool) -> int:
                                          first.precision, first.refine), indent=1) + "\n"
     n_ok = sum(s.ok for s in selections)
     if args.out:
-        write_text_atomic(args.out, as_json() if fmt == "json" else "".join(x + "\n" for x in txt_lines(results, scenes)))
+        lines = tum_lines(results, timestamps) if fmt == "tum" else txt_lines(results, scenes)
+        write_text_atomic(args.out, as_json() if fmt == "json" else "".join(x + "\n" for x in lines))
         print(f"localized {n_ok}/{len(results)} images in {len(selector.scenes)} scenes -> {args.out}")
     elif args.format == "json":
         print(as_json(), end="")
-    elif args.format == "txt":
-        print("\n".join(txt_lines(results, scenes)))
+    elif args.format in ("txt", "tum"):
+        print("\n".join(tum_lines(results, timestamps) if fmt == "tum" else txt_lines(results, scenes)))
     else:
         print(table(results, scenes))
         print(f"localized {n_ok}/{len(results)} images in {len(selector.scenes)} scenes")

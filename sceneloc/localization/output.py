@@ -3,9 +3,11 @@ from __future__ import annotations
 
 import math
 
-from sceneloc.geometry import quat_wxyz_from_matrix
+from sceneloc.errors import InputError
+from sceneloc.geometry import invert_rigid, quat_wxyz_from_matrix
 from sceneloc.localization.localizer import LocalizationResult
 from sceneloc.localization.selection import SelectionResult
+from sceneloc.scenes.tum import format_tum_line, timestamp_of
 
 OUTPUT_FORMAT = "sceneloc-localization"
 OUTPUT_VERSION = 1
@@ -26,6 +28,26 @@ def txt_lines(results: list[LocalizationResult], scenes: list[str | None] | None
         extra = [scenes[i]] if scenes is not None else []
         lines.append(" ".join([r.image, *map(_fmt, q), *map(_fmt, r.cam_from_world[:3, 3]), *extra]))
     return lines
+
+
+def query_timestamps(queries) -> list[float]:
+    """Each query's timestamp for ``--format tum``: its TUM frame's, else its file stem as a number; InputError
+    naming the first image without one (checked before localizing anything)."""
+    out = []
+    for q in queries:
+        t = q.timestamp if q.timestamp is not None else timestamp_of(q.name)
+        if t is None:
+            raise InputError(f"{q.name}: --format tum needs a timestamp, and this image is no TUM RGB-D frame and "
+                             "its file name is not a number (e.g. 1305031910.765238.png)")
+        out.append(t)
+    return out
+
+
+def tum_lines(results: list[LocalizationResult], timestamps: list[float]) -> list[str]:
+    """``timestamp tx ty tz qx qy qz qw`` (world_from_cam, quat_xyzw: the TUM RGB-D trajectory format that evo
+    and the TUM tools read) for every localized image; failed ones are left out."""
+    return [format_tum_line(t, invert_rigid(r.cam_from_world)) for r, t in zip(results, timestamps)
+            if r.cam_from_world is not None]
 
 
 def to_json(results: list[LocalizationResult], model_path: str, threshold_px: float, precision: str | None = None,

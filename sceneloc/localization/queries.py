@@ -135,6 +135,7 @@ class Query:
     path: Path
     scene_K: np.ndarray | None = None
     scene_size: tuple[int, int] | None = None
+    timestamp: float | None = None  # seconds: a TUM RGB-D frame's, else a numeric file stem's (output --format tum)
 
 
 def _scene_camera(root: Path, cache: dict) -> tuple[np.ndarray, tuple[int, int]] | None:
@@ -166,7 +167,7 @@ def gather_queries(args: list[str]) -> list[Query]:
             cache[p] = (scene.K, (scene.width, scene.height))
             for f in scene.test:
                 queries.append(Query(str(p / f.color_path.relative_to(scene.root)), f.color_path, scene.K,
-                                     (scene.width, scene.height)))
+                                     (scene.width, scene.height), f.timestamp))
             continue
         if p.is_dir():
             files = sorted(q for q in p.iterdir() if q.is_file() and q.suffix.lower() in IMAGE_SUFFIXES)

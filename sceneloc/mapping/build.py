@@ -102,7 +102,7 @@ def _map_images(images, out, camera_model, focal, intrinsics, single_camera, mat
     scene = load_scene(images) if is_scene_folder(images) else None
     pose_scene = load_scene(poses_from) if poses_from is not None else None
     align_scene = load_scene(align_to) if align_to is not None else None
-    image_list = sfm.scene_images(scene) if scene is not None else sfm.list_folder_images(images, exclude=out)
+    image_list = sfm.scene_images(scene, out) if scene is not None else sfm.list_folder_images(images, exclude=out)
     K_known = (pose_scene or scene).K if (pose_scene or scene) is not None and focal is None and intrinsics is None \
         else None
     if K_known is not None:

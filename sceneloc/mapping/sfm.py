@@ -18,6 +18,7 @@ import pycolmap
 from tqdm import tqdm
 
 from sceneloc.errors import InputError
+from sceneloc.files import write_bytes_atomic
 from sceneloc.geometry import camera_center, from_rigid3d, pose_error, to_rigid3d
 from sceneloc.runtime import cpu_threads
 from sceneloc.scenes.sevenscenes import Scene
@@ -78,12 +79,29 @@ def image_size(path: Path) -> tuple[int, int] | None:
     return int(img.shape[1]), int(img.shape[0])
 
 
-def scene_images(scene: Scene) -> ImageList:
-    """The training split of a 7-Scenes-format scene."""
+SCENE_IMAGES_DIR = "scene_images"
+
+
+def scene_images(scene: Scene, out: Path | None = None) -> ImageList:
+    """The training split of a scene. A scene whose frames pass through a lens (``scene.lenses()``: TUM RGB-D) is
+    mapped from its undistorted frames, written once into ``out/scene_images/<frame name>.png``, so that the map
+    (the SIFT baseline's, or triangulated targets) sees the pixels and the K that every other stage sees."""
     if not scene.train:
         raise InputError(f"{scene.root}: the scene has no training frames (TrainSplit.txt missing or empty)")
-    names = [f.color_path.relative_to(scene.root).as_posix() for f in scene.train]
-    return ImageList(scene.root, names, [(scene.width, scene.height)] * len(names))
+    if not scene.lenses() or out is None:
+        names = [f.color_path.relative_to(scene.root).as_posix() for f in scene.train]
+        return ImageList(scene.root, names, [(scene.width, scene.height)] * len(names))
+    folder = Path(out) / SCENE_IMAGES_DIR
+    names = []
+    for f in scene.train:
+        name = f"{f.name}.png"
+        path = folder / name
+        if not path.exists():
+            path.parent.mkdir(parents=True, exist_ok=True)
+            _, png = cv2.imencode(".png", cv2.cvtColor(scene.load_color(f), cv2.COLOR_RGB2BGR))
+            write_bytes_atomic(path, png.tobytes())
+        names.append(name)
+    return ImageList(folder, names, [(scene.width, scene.height)] * len(names))
 
 
 def check_images(images: ImageList, single_camera: bool, fixed_intrinsics: bool) -> None:

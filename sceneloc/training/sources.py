@@ -86,7 +86,8 @@ def from_map_folder(root: Path, supervision: str = "auto", scale: float | None =
 
 def from_scene(root: Path, supervision: str = "auto", scale: float | None = 1.0, target_width: int = 320,
                progress: bool = True) -> TrainingSet:
-    """Training split of a 7-Scenes-format scene."""
+    """Training split of a scene (any layout: scenes.detect); the lens its frames were undistorted through goes
+    into ``cameras``."""
     scene = load_scene(root)
     frames = scene.train
     if not frames:
@@ -98,7 +99,9 @@ def from_scene(root: Path, supervision: str = "auto", scale: float | None = 1.0,
         missing = sum(f.depth_path is None for f in frames)
         raise InputError(f"{root}: --supervision depth, but {missing} of {len(frames)} training frames have no depth")
     if supervision == "sfm":
-        return triangulated(root, scene.width, scene.height, scale, target_width, progress)
+        ts = triangulated(root, scene.width, scene.height, scale, target_width, progress)
+        ts.cameras = scene.lenses()  # the map saw the undistorted frames: queries from the raw lens are undistorted
+        return ts
 
     size = training_size(scene.width, scene.height, scale, target_width)
 
@@ -120,7 +123,8 @@ def from_scene(root: Path, supervision: str = "auto", scale: float | None = 1.0,
     return TrainingSet(images=[g for g, _ in loaded], Ks=np.repeat(K[None], len(frames), 0),
                        cam_from_world=np.stack([f.cam_from_world for f in frames]), names=[f.name for f in frames],
                        supervision=supervision,
-                       depth_mm=np.stack([d for _, d in loaded]) if supervision == "depth" else None)
+                       depth_mm=np.stack([d for _, d in loaded]) if supervision == "depth" else None,
+                       cameras=scene.lenses())  # a lens the scene undistorts (TUM): queries from it are undistorted
 
 
 def triangulated(root: Path, width: int, height: int, scale: float | None = 1.0, target_width: int = 320,
