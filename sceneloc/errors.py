@@ -1,4 +1,6 @@
-"""Errors that the CLI reports as one line and exit code 2 (bad input or usage)."""
+"""Errors that the CLI reports as one line and exit code 2 (bad input or usage), and warning lines."""
+
+import sys
 
 
 class InputError(Exception):
@@ -6,3 +8,8 @@ class InputError(Exception):
 
     The message names the file and the problem; the CLI prints it on one line and exits with 2.
     """
+
+
+def warn(message: str) -> None:
+    """One warning line on stderr (stdout stays for results), as the CLI prints them."""
+    print(f"sceneloc: warning: {message}", file=sys.stderr, flush=True)

@@ -14,7 +14,8 @@ from pathlib import Path
 
 from sceneloc.benchmark.methods import MethodRun, SiftBuild, run_sceneloc, run_sift, sfm_map, sift_map_options
 from sceneloc.benchmark.sift import SiftBaseline
-from sceneloc.errors import InputError
+from sceneloc.errors import InputError, warn
+from sceneloc.network.model_file import model_file_problem
 from sceneloc.scenes.detect import load_scene
 
 
@@ -51,6 +52,17 @@ class SceneOutcome:
     seconds: float
 
 
+def _reusable(reuse_path: Path | None) -> bool:
+    """Whether ``--models`` holds a complete model for the scene (by content); a warning line where its file is
+    there but is not one (the scene is then trained)."""
+    if reuse_path is None or not reuse_path.exists():
+        return False
+    why = model_file_problem(reuse_path)
+    if why:
+        warn(f"{reuse_path}: not reused, the scene is trained: {why}")
+    return not why
+
+
 def benchmark_scene(path: Path, scene_work: Path, model_path: Path, o: SceneOptions) -> SceneOutcome:
     """Build each method on one scene and localize its test frames; nothing of the report is written here.
 
@@ -79,7 +91,7 @@ def benchmark_scene(path: Path, scene_work: Path, model_path: Path, o: SceneOpti
             f"{100 * err.get('median', float('nan')):.2f} cm (median) / {100 * err.get('max', float('nan')):.2f} cm "
             "(max) from the ground truth")
     reuse_path = models / f"{scene.name}.pt" if models is not None else None
-    trains = "sceneloc" in methods and not (reuse_path is not None and reuse_path.exists())
+    trains = "sceneloc" in methods and not _reusable(reuse_path)
     sift_dir = scene_work / "sift_map"
     sift_options = None
     if "sift" in methods and poses == "gt":

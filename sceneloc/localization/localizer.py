@@ -45,7 +45,7 @@ from sceneloc.localization.queries import CameraOption, DecodedImage, Query, pre
 from sceneloc.localization.trust import disagrees, untrusted
 from sceneloc.network import int8
 from sceneloc.network.keyframes import detect
-from sceneloc.network.model_file import load_model
+from sceneloc.network.model_file import SceneModel, load_model
 from sceneloc.network.predict import predict_query
 from sceneloc.runtime import one_blas_thread, pick_device
 
@@ -57,6 +57,7 @@ MAX_CENTER_DISTANCE_SCALES = 10.0  # a camera this many scene radii from the sce
 # stayed under it, right ones of a decent model far above (docs/method.md, "Figures behind the code").
 DEFAULT_MIN_INLIER_RATIO = 0.05
 MIN_SPREAD_SCALES = 0.01  # inlier points spanning less than 1% of the scene radius cannot fix a pose
+IN_MEMORY = "<model in memory>"  # a Localizer's model_path where its model came from memory (from_model)
 PRECISIONS = ("auto", "int8", "fp32")  # of the encoder at query time (Localizer)
 REFINEMENTS = ("auto", "keyframes", "none")  # the last step of a query (Localizer)
 # A pose found from a motion prior (Localizer.localize's prior_cam_from_world) stands only this close to the prior:
@@ -191,14 +192,21 @@ class Localizer:
     :mod:`sceneloc.localization.trust` (to study them: benchmarks/bench_trust.py).
     """
 
-    def __init__(self, model_path: str | Path, device: str = "auto", threshold_px: float = DEFAULT_THRESHOLD_PX,
-                 iterations: int | None = None, min_inliers: int | None = None,
-                 min_inlier_ratio: float = DEFAULT_MIN_INLIER_RATIO, camera: CameraOption | None = None,
-                 precision: str = "auto", refine: str = "auto", lens: str = "auto", trust: bool = True):
-        self.device = pick_device(device)
+    def __init__(self, model_path: str | Path | SceneModel, device: str = "auto",
+                 threshold_px: float = DEFAULT_THRESHOLD_PX, iterations: int | None = None,
+                 min_inliers: int | None = None, min_inlier_ratio: float = DEFAULT_MIN_INLIER_RATIO,
+                 camera: CameraOption | None = None, precision: str = "auto", refine: str = "auto",
+                 lens: str = "auto", trust: bool = True):
         self.trust = trust
-        self.model_path = Path(model_path)
-        self.model = load_model(model_path, self.device)
+        if isinstance(model_path, SceneModel):  # from_model: a model in memory, on its own device
+            self.model, self.model_path = model_path, Path(IN_MEMORY)
+            self.device = self.model.net.center.device if device == "auto" else pick_device(device)
+            if self.model.net.center.device.type != self.device.type:
+                raise ValueError(f"the model is on {self.model.net.center.device}, not on {self.device}")
+        else:
+            self.device = pick_device(device)
+            self.model_path = Path(model_path)
+            self.model = load_model(model_path, self.device)
         self.precision = _pick_precision(precision, self.model, self.device, self.model_path)
         self.refine = _pick_refinement(refine, self.model, self.model_path)
         if lens not in LENS_MODES:
@@ -214,6 +222,13 @@ class Localizer:
         self._center = self.model.net.center.detach().cpu().numpy().reshape(3).astype(float)
         self._scale = float(self.model.net.scale)
         self._scene_cache: dict = {}
+
+    @classmethod
+    def from_model(cls, model: SceneModel, **options) -> Localizer:
+        """A localizer over a model in memory (:func:`~sceneloc.network.model_file.model_in_memory`, or one
+        :func:`~sceneloc.network.model_file.load_model` gave), with the options of ``__init__``: the same state as
+        from its file. ``device`` "auto" keeps the model's; another device than the model's is a ValueError."""
+        return cls(model, **options)
 
     def localize(self, image: str | Path | np.ndarray | DecodedImage, K: np.ndarray | None = None,
                  name: str | None = None, query: Query | None = None,

@@ -4,6 +4,7 @@ Written atomically, read with ``weights_only=True``: a file that would run code 
 """
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -31,12 +32,16 @@ class SceneModel:
     keyframes: Keyframes | None = None  # None in files without them
     _inference_net: SceneCoordNet | None = field(default=None, repr=False)
     _int8_encoder: nn.Module | None = field(default=None, repr=False)
+    # the lazy parts are built once under it: several threads may query one model (a service's workers)
+    _build_lock: threading.RLock = field(default_factory=threading.RLock, repr=False, compare=False)
 
     @property
     def inference_net(self) -> SceneCoordNet:
         """``net`` with BatchNorm folded into the convolutions (:func:`fuse_conv_bn`), built once."""
         if self._inference_net is None:
-            self._inference_net = fuse_conv_bn(self.net)
+            with self._build_lock:
+                if self._inference_net is None:
+                    self._inference_net = fuse_conv_bn(self.net)
         return self._inference_net
 
     @property
@@ -45,7 +50,9 @@ class SceneModel:
         if self._int8_encoder is None:
             if not self.meta.get("int8"):
                 raise ValueError("the model file has no int8 calibration")
-            self._int8_encoder = int8.quantized_encoder(self.inference_net.encoder, self.meta["int8"])
+            with self._build_lock:
+                if self._int8_encoder is None:
+                    self._int8_encoder = int8.quantized_encoder(self.inference_net.encoder, self.meta["int8"])
         return self._int8_encoder
 
     @property
@@ -62,14 +69,27 @@ def save_model(path: str | Path, net: SceneCoordNet, meta: dict, fp16: bool = Tr
 
     ``keyframes`` (:class:`~sceneloc.network.keyframes.Keyframes`) go into the file too, for precise queries."""
     path = Path(path)
+    write_payload(path, _payload(net, meta, fp16, keyframes))
+    return path.stat().st_size
+
+
+def _payload(net: SceneCoordNet, meta: dict, fp16: bool, keyframes) -> dict:
+    """What a model file holds (:func:`save_model` writes it, :func:`model_in_memory` reads it back unwritten)."""
     head_only = meta.get("arch", {}).get("encoder") == "pretrained"  # the package ships the encoder
     state = {k: (v.half() if fp16 and v.is_floating_point() and k not in ("center", "scale") else v).cpu()
              for k, v in net.state_dict().items() if not (head_only and k.startswith("encoder."))}
     payload = {"format": FORMAT, "version": FORMAT_VERSION, "meta": plain(meta), "state_dict": state}
     if keyframes is not None:
         payload["keyframes"] = keyframes.to_payload()
-    write_payload(path, payload)
-    return path.stat().st_size
+    return payload
+
+
+def model_in_memory(net: SceneCoordNet, meta: dict, keyframes=None, device: str | torch.device = "cpu",
+                    encoder_file: str | Path | None = None) -> SceneModel:
+    """The :class:`SceneModel` that :func:`load_model` would give for the file ``save_model(path, net, meta,
+    keyframes=keyframes)`` writes, without writing it: the same fp16 weights, plain metadata (its int8 record
+    included) and keyframes, in a network of its own (``net`` is left as it is). Training validates with it."""
+    return _model_from_payload(_payload(net, meta, True, keyframes), device, encoder_file, "<model in memory>")
 
 
 def read_model_payload(path: str | Path) -> dict:
@@ -84,7 +104,12 @@ def read_model_payload(path: str | Path) -> dict:
 def load_model(path: str | Path, device: str | torch.device = "cpu", encoder_file: str | Path | None = None) -> SceneModel:
     """The model file at ``path``; a head-only file gets the shipped encoder (or ``encoder_file``) back, and is
     refused where that encoder's hash is not the one it was trained with."""
-    payload = read_model_payload(path)
+    return _model_from_payload(read_model_payload(path), device, encoder_file, path)
+
+
+def _model_from_payload(payload: dict, device: str | torch.device, encoder_file: str | Path | None,
+                        path: str | Path) -> SceneModel:
+    """The model a payload describes (``path`` names it in errors)."""
     meta = payload["meta"]
     try:
         net = SceneCoordNet(**arch_kwargs(meta["arch"]))
@@ -111,3 +136,42 @@ def describe_model(path: str | Path) -> dict:
     n_params = sum(v.numel() for v in payload["state_dict"].values())
     return {"model": str(path), "format_version": payload["version"], "bytes": Path(path).stat().st_size,
             "parameters": n_params, **meta}
+
+
+def model_file_problem(path: str | Path) -> str:
+    """Why ``path`` is not a complete sceneloc model file ("" where it is), from its content: it loads with
+    ``weights_only=True``, has the model header and version, and its metadata, weights and keyframes are there.
+    A training's side files (``x.pt.ckpt``, ``x.pt.validate.pt`` of an interrupted older sceneloc) are named as such."""
+    path = Path(path)
+    if ".pt" in Path(path.stem).suffixes:  # x.pt.validate.pt, x.pt.ckpt: derived from another model's name
+        base = path.name[:path.name.index(".pt.") + 3]
+        kind = ("a training checkpoint" if path.suffix == ".ckpt"
+                else "a validation copy an interrupted training left" if path.name.endswith(".validate.pt")
+                else "a side file")
+        return f"{kind} of {base}, not a model of its own"
+    try:
+        payload = read_model_payload(path)
+    except InputError as e:
+        return str(e).removeprefix(f"{path}: ")
+    meta, state = payload.get("meta"), payload.get("state_dict")
+    if not isinstance(meta, dict) or not isinstance(state, dict) or not state:
+        return "not a complete model file (no metadata or no weights)"
+    missing = [k for k in ("arch", "train_size", "K") if k not in meta]
+    if missing:
+        return f"not a complete model file (its metadata lacks {', '.join(missing)})"
+    return ""
+
+
+def complete_model_files(folder: str | Path) -> tuple[list[Path], list[str]]:
+    """(the complete model files of ``folder``, sorted; one line per other file named like a model, ``*.pt*``,
+    saying why it is not one). The content decides, not the name alone: a truncated ``x.pt`` is not a model."""
+    models, skipped = [], []
+    for f in sorted(Path(folder).iterdir()):
+        if not f.is_file() or ".pt" not in f.suffixes:
+            continue
+        why = model_file_problem(f)
+        if why:
+            skipped.append(f"{f}: skipped: {why}")
+        else:
+            models.append(f)
+    return models, skipped

@@ -5,8 +5,9 @@ import re
 from dataclasses import dataclass
 from pathlib import Path
 
-from sceneloc.errors import InputError
+from sceneloc.errors import InputError, warn
 from sceneloc.localization.localizer import Localizer
+from sceneloc.network.model_file import complete_model_files
 
 SCENE_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")  # a URL path segment as it is, no escaping
 
@@ -36,13 +37,17 @@ class Scene:
 
 
 def model_files(model_or_dir: str | Path) -> list[Path]:
-    """The model file given, or every ``*.pt`` file in the folder given (sorted); InputError where there is none
-    or a name is not a usable scene name."""
+    """The model file given, or every complete model file in the folder given (sorted; checked by content, a
+    warning line for each other ``*.pt*`` file: :func:`~sceneloc.network.model_file.complete_model_files`);
+    InputError where there is none or a name is not a usable scene name."""
     p = Path(model_or_dir)
     if p.is_dir():
-        files = sorted(f for f in p.iterdir() if f.is_file() and f.suffix == ".pt")
+        files, skipped = complete_model_files(p)
+        for line in skipped:
+            warn(line)
         if not files:
-            raise InputError(f"{p}: folder holds no model files (*.pt)")
+            more = f" ({len(skipped)} other *.pt* files skipped, see above)" if skipped else ""
+            raise InputError(f"{p}: folder holds no complete model files (*.pt){more}")
     elif p.is_file():
         files = [p]
     else:

@@ -12,12 +12,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
 from sceneloc.geometry import pose_error
 from sceneloc.localization.localizer import Localizer
+from sceneloc.network.model_file import SceneModel
 
 # a view is right within 5 cm / 5 degrees (metric scenes) or 1% of the camera spread / 5 degrees (SfM units)
 RIGHT_T_M, RIGHT_R_DEG, RIGHT_T_SPREAD = 0.05, 5.0, 0.01
@@ -83,11 +83,12 @@ def threshold_t(metric: bool, world_from_cam: np.ndarray) -> float:
     return RIGHT_T_SPREAD * float(np.sqrt(np.mean(np.sum((c - c.mean(0)) ** 2, 1))))
 
 
-def validate(model_path: Path, views, device: str, minutes: float, thr_t: float) -> Validation:
-    """Localize the held-out ``views`` (``training.keyframes.View``) with the model file and score them."""
+def validate(model: SceneModel, views, device: str, minutes: float, thr_t: float) -> Validation:
+    """Localize the held-out ``views`` (``training.keyframes.View``) with the model as its file would hold it
+    (:func:`~sceneloc.network.model_file.model_in_memory`: no file is written) and score them."""
     errors = {}
     for refine in ("auto", "none"):
-        loc = Localizer(model_path, device=device, refine=refine)
+        loc = Localizer.from_model(model, device=device, refine=refine)
         errs = []
         for v in views:
             r = loc.localize(v.load_rgb(), K=v.K, name=v.name)

@@ -30,7 +30,7 @@ from sceneloc.network import int8
 from sceneloc.network.encoders import ENCODERS, FROM_PRETRAINED, FROZEN, fit_batchnorm, pretrained_encoder
 from sceneloc.network.keyframes import Keyframes
 from sceneloc.network.model import OUTPUT_STRIDE, SceneCoordNet, arch_kwargs, encoder_arch, fuse_conv_bn, normalise_gray
-from sceneloc.network.model_file import save_model
+from sceneloc.network.model_file import model_in_memory, save_model
 from sceneloc.runtime import autocast, cpu_has_fast_bf16, numpy_without_hugepages, pick_device
 from sceneloc.training.auto import Validation, cycle_minutes, stop_reason, threshold_t, validate, validation_views
 from sceneloc.training.batches import make_batch
@@ -226,10 +226,9 @@ def _train(scene, model_path, minutes, iterations, supervision, device, resume, 
             break
         meta = _meta(cfg, arch, scene, ts, center, scale, warmup, state, recent, dev, W, H, view_check, held_out,
                      history, "")
-        trial = model_path.with_name(model_path.name + ".validate.pt")
-        save_model(trial, net.eval(), meta, keyframes=keyframes)
+        # the model as its file would hold it, in memory: an interrupted run leaves no side file behind
+        trial = model_in_memory(net.eval(), meta, keyframes, dev, cfg.encoder_file)
         history.append(validate(trial, held_out_views, str(dev), done, thr_t))
-        trial.unlink(missing_ok=True)
         state["validation"] = [dataclasses.asdict(v) for v in history]
         v = history[-1]
         stop = stop_reason(history, done, cfg.max_minutes)

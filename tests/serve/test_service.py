@@ -19,6 +19,7 @@ import torch
 
 from sceneloc.cli.main import main as cli_main
 from sceneloc.client import Client, ServiceError
+from sceneloc.errors import InputError
 from sceneloc.geometry import invert_rigid, make_rigid, matrix_from_quat_wxyz, pose_error
 from sceneloc.localization.localizer import PRIOR_MAX_ROTATION_RAD, Localizer
 from sceneloc.localization.tracking import Track
@@ -227,6 +228,23 @@ def test_a_folder_serves_each_model_as_a_scene(small_model, kf_model, kf_scene, 
             assert dt < 0.01 and np.degrees(dr) < 0.5, (dt, np.degrees(dr))
         r = httpx.post(f"{url}/v1/scenes/small/localize", content=b"x", headers={"Content-Type": "image/png"})
         assert r.status_code == 404 and "room, tiny" in r.json()["message"]
+
+
+def test_a_folder_serves_complete_models_only_and_names_the_others(small_model, tmp_path, capsys):
+    folder = tmp_path / "models"
+    folder.mkdir()
+    data = small_model.read_bytes()
+    (folder / "room.pt").write_bytes(data)
+    (folder / "cut.pt").write_bytes(data[:len(data) // 2])  # truncated
+    (folder / "room.pt.validate.pt").write_bytes(data)  # an interrupted older training's side file
+    with running(folder) as (url, _):
+        assert [s["name"] for s in httpx.get(f"{url}/v1/scenes").json()["scenes"]] == ["room"]
+    err = [line for line in capsys.readouterr().err.splitlines() if line.startswith("sceneloc: warning:")]
+    assert len(err) == 2 and f"{folder / 'cut.pt'}: skipped: not a sceneloc model file" in err[0]
+    assert f"{folder / 'room.pt.validate.pt'}: skipped: a validation copy" in err[1]
+    (folder / "room.pt").unlink()
+    with pytest.raises(InputError, match="no complete model files"):
+        build_service(folder, ServeConfig(workers=1, threads=1))
 
 
 # --- bad input --------------------------------------------------------------------------------------

@@ -56,14 +56,27 @@ def test_threshold_is_metric_or_a_share_of_the_camera_spread():
 
 
 @pytest.mark.slow
-def test_auto_holds_views_out_validates_and_says_why_it_stopped(tmp_path):
+def test_auto_holds_views_out_validates_and_says_why_it_stopped(tmp_path, monkeypatch):
     from sceneloc.scenes.synthetic import synth_scene
+    from sceneloc.training import trainer
 
     scene = synth_scene(tmp_path / "room", frames=40, train_seqs=2, test_seqs=1, width=160, height=120, seed=3,
                         progress=False)
-    model = tmp_path / "m.pt"
+    out = tmp_path / "out"
+    out.mkdir()
+    model = out / "m.pt"
+    seen = []
+
+    def validate(trial, *args):  # what the output folder holds while a cycle is validated
+        seen.append(sorted(p.name for p in out.iterdir()))
+        return auto.validate(trial, *args)
+
+    monkeypatch.setattr(trainer, "validate", validate)
     r = train(scene, model, minutes="auto", first_minutes=0.05, max_minutes=0.1, device="cpu", crop=64, scale=1.0,
               progress=False, keyframes=10)
+    # validation runs on the model in memory: no file beside the model and its checkpoint, then the model alone
+    assert seen and all(set(names) <= {"m.pt.ckpt"} for names in seen), seen
+    assert sorted(p.name for p in out.iterdir()) == ["m.pt"]
     assert r.stop  # converged, a plateau or the cap, said in words
     assert len(r.held_out) == 6  # one in 12 of 80 views
     meta = load_model(model).meta
