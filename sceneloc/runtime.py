@@ -8,6 +8,7 @@ from __future__ import annotations
 import functools
 import os
 import platform
+import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -122,9 +123,38 @@ def _openblas():
     return ThreadpoolController().select(internal_api="openblas")
 
 
-def one_blas_thread():
-    """A context manager: OpenBLAS (every copy loaded) on one thread inside, as before outside (about 30 us)."""
-    return _openblas().limit(limits=1)
+class _OneBlasThread:
+    """The process-wide OpenBLAS limit shared by every thread inside :func:`one_blas_thread`: the first to enter
+    sets it, the last to leave restores what was there before. A limit per ``with`` would not do with several
+    threads: their enter/exit pairs interleave, and one that restores while another is inside (or restores the
+    limit another set) leaves BLAS on one thread for good, or on all of them mid-query."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._inside = 0
+        self._limiter = None
+
+    def __enter__(self) -> None:
+        with self._lock:
+            if self._inside == 0:
+                self._limiter = _openblas().limit(limits=1)
+            self._inside += 1
+
+    def __exit__(self, *exc) -> None:
+        with self._lock:
+            self._inside -= 1
+            if self._inside == 0:
+                self._limiter.restore_original_limits()
+                self._limiter = None
+
+
+_ONE_BLAS_THREAD = _OneBlasThread()
+
+
+def one_blas_thread() -> _OneBlasThread:
+    """A context manager: OpenBLAS (every copy loaded) on one thread inside, as before once no thread is inside
+    (about 30 us); safe with several threads at once (a service's workers)."""
+    return _ONE_BLAS_THREAD
 
 
 def environment(device: str) -> dict:

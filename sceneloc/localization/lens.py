@@ -11,7 +11,7 @@ slower per photo than the table.
 """
 from __future__ import annotations
 
-import functools
+import threading
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -35,6 +35,9 @@ class MapCamera:
     params: list[float]
     images: int = 0
     _tables: tuple | None = field(default=None, repr=False)
+    _cameras: tuple | None = field(default=None, repr=False)
+    # the cameras and the tables are built once under it: a service's workers undistort at once
+    _lock: threading.Lock = field(default_factory=threading.Lock, repr=False, compare=False)
 
     @classmethod
     def from_meta(cls, d: dict) -> MapCamera:
@@ -45,13 +48,17 @@ class MapCamera:
     def distorted(self) -> bool:
         return self.model not in UNDISTORTED_MODELS
 
-    @functools.cached_property
+    @property
     def cameras(self) -> tuple[pycolmap.Camera, pycolmap.Camera]:
-        """(this lens as a pycolmap camera, the pinhole camera of its undistorted images)."""
-        cam = pycolmap.Camera(model=self.model, width=self.width, height=self.height, params=self.params)
-        if not self.distorted:
-            return cam, cam
-        return cam, pycolmap.undistort_camera(pycolmap.UndistortCameraOptions(), cam)
+        """(this lens as a pycolmap camera, the pinhole camera of its undistorted images), built once."""
+        if self._cameras is None:
+            with self._lock:
+                if self._cameras is None:
+                    cam = pycolmap.Camera(model=self.model, width=self.width, height=self.height, params=self.params)
+                    pin = cam if not self.distorted else pycolmap.undistort_camera(pycolmap.UndistortCameraOptions(),
+                                                                                   cam)
+                    self._cameras = (cam, pin)
+        return self._cameras
 
     @property
     def K(self) -> np.ndarray:
@@ -67,15 +74,21 @@ class MapCamera:
         """The photo as the training images were undistorted (size :attr:`undistorted_size`)."""
         if not self.distorted:
             return rgb
+        cam, pin = self.cameras  # outside the lock below: it takes the lock itself
         if self._tables is None:
-            cam, pin = self.cameras
-            w, h = self.undistorted_size
-            u, v = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)  # COLMAP: pixel centres at +0.5
-            rays = np.c_[pin.cam_from_img(np.c_[u.ravel(), v.ravel()]), np.ones(u.size)]
-            src = cam.img_from_cam(rays, check_cheirality=False) - 0.5  # OpenCV: pixel centres at integers
-            self._tables = cv2.convertMaps(src[:, 0].reshape(h, w).astype(np.float32),
-                                           src[:, 1].reshape(h, w).astype(np.float32), cv2.CV_16SC2)
+            with self._lock:
+                if self._tables is None:
+                    self._tables = self._remap_tables(cam, pin)
         return cv2.remap(rgb, *self._tables, interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+
+    def _remap_tables(self, cam: pycolmap.Camera, pin: pycolmap.Camera) -> tuple:
+        """OpenCV's remap tables from the undistorted image's pixels to the photo's."""
+        w, h = self.undistorted_size
+        u, v = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)  # COLMAP: pixel centres at +0.5
+        rays = np.c_[pin.cam_from_img(np.c_[u.ravel(), v.ravel()]), np.ones(u.size)]
+        src = cam.img_from_cam(rays, check_cheirality=False) - 0.5  # OpenCV: pixel centres at integers
+        return cv2.convertMaps(src[:, 0].reshape(h, w).astype(np.float32),
+                               src[:, 1].reshape(h, w).astype(np.float32), cv2.CV_16SC2)
 
 
 def map_cameras(meta: dict) -> list[MapCamera]:
