@@ -22,15 +22,20 @@ import httpx
 from sceneloc.errors import InputError
 
 TOKEN_ENV = "SCENELOC_TOKEN"
+REQUEST_ID_HEADER = "X-Request-ID"  # sceneloc.serve.app's: the client needs no FastAPI
 _SUFFIX_TYPES = {".jpg": "image/jpeg", ".jpeg": "image/jpeg", ".png": "image/png"}
 
 
 class ServiceError(InputError):
-    """An error answer of the service (``status``, ``code``, ``message``), or no answer at all (``status`` 0)."""
+    """An error answer of the service (``status``, ``code``, ``message``), or no answer at all (``status`` 0);
+    ``request_id`` is the id the service's log names the request by (its X-Request-ID), None without an answer."""
 
-    def __init__(self, status: int, code: str, message: str, retry_after_s: float | None = None):
-        super().__init__(f"{message} (HTTP {status}, {code})" if status else message)
+    def __init__(self, status: int, code: str, message: str, retry_after_s: float | None = None,
+                 request_id: str | None = None):
+        rid = f", request id {request_id}" if request_id else ""
+        super().__init__(f"{message} (HTTP {status}, {code}{rid})" if status else message)
         self.status, self.code, self.message, self.retry_after_s = status, code, message, retry_after_s
+        self.request_id = request_id
 
 
 class Client:
@@ -123,7 +128,8 @@ class Client:
         if r.status_code >= 400:
             raise ServiceError(r.status_code, body.get("error", "http_error"),
                                body.get("message", r.text[:200] or r.reason_phrase),
-                               _retry_after(r) if r.status_code == 503 else None)
+                               _retry_after(r) if r.status_code == 503 else None,
+                               body.get("request_id") or r.headers.get(REQUEST_ID_HEADER))
         return body
 
 

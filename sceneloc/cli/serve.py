@@ -27,7 +27,7 @@ def run(args) -> int:
     # imported here, not at the top: FastAPI and uvicorn are an optional extra, and every other command must
     # work without them
     try:
-        from sceneloc.serve.server import announce, build_service, listen_socket
+        from sceneloc.serve.server import announce, build_service, listen_socket, log_to_stderr
     except ImportError as e:
         raise InputError(f"sceneloc serve needs FastAPI and uvicorn ({e.name} is missing): "
                          f"pip install -e \".[serve]\"") from None
@@ -37,6 +37,7 @@ def run(args) -> int:
         config.token = os.environ[TOKEN_ENV]
     config.check()
     sock = listen_socket(config.host, config.port)  # first: a taken port fails before the models load
+    log_to_stderr()
     service = build_service(args.model, config)
     announce(service, config, port=sock.getsockname()[1])
     service.run(sock)

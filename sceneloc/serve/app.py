@@ -8,8 +8,10 @@ from __future__ import annotations
 
 import asyncio
 import hmac
+import logging
 import time
-from collections.abc import AsyncIterator
+import uuid
+from collections.abc import AsyncIterator, Callable
 from contextlib import asynccontextmanager
 from dataclasses import dataclass
 from typing import Annotated
@@ -19,7 +21,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, PlainTextResponse
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from pydantic import ValidationError
-from starlette.datastructures import UploadFile
+from starlette.datastructures import MutableHeaders, UploadFile
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.formparsers import MultiPartException, MultiPartParser
 
@@ -47,6 +49,8 @@ MULTIPART = "multipart/form-data"
 # what a multipart form may hold besides the image: LocalizeParams' fields, and no more (each at most 1 kB)
 MAX_FORM_FIELDS = 16
 UPLOAD_ERROR_STATUS = {"too_many_pixels": 413}  # the others are 400
+REQUEST_ID_HEADER = "X-Request-ID"  # on every answer; the log names a failed request by it
+logger = logging.getLogger("sceneloc.serve")
 
 
 class ApiError(Exception):
@@ -111,9 +115,10 @@ def create_app(scenes: dict[str, Scene], config: ServeConfig, workers: int, thre
                            {"WWW-Authenticate": "Bearer"})
 
     @app.exception_handler(ApiError)
-    async def _api_error(_request: Request, e: ApiError) -> JSONResponse:
+    async def _api_error(request: Request, e: ApiError) -> JSONResponse:
         metrics.inc("sceneloc_rejected_total", str(e.status), e.code)
-        return JSONResponse({"error": e.code, "message": e.message}, e.status, headers=e.headers)
+        return JSONResponse({"error": e.code, "message": e.message, "request_id": _request_id(request)}, e.status,
+                            headers=e.headers)
 
     @app.exception_handler(RequestValidationError)
     async def _validation_error(_request: Request, e: RequestValidationError) -> JSONResponse:
@@ -124,10 +129,9 @@ def create_app(scenes: dict[str, Scene], config: ServeConfig, workers: int, thre
         code = {404: "not_found", 405: "method_not_allowed"}.get(e.status_code, "http_error")
         return await _api_error(_request, ApiError(e.status_code, code, str(e.detail), getattr(e, "headers", None)))
 
-    @app.exception_handler(Exception)
-    async def _internal_error(_request: Request, e: Exception) -> JSONResponse:
-        # the service keeps serving; the message names the exception, never a traceback
-        return await _api_error(_request, ApiError(500, "internal", f"internal error: {type(e).__name__}: {e}"))
+    # outermost but for Starlette's own error middleware: every answer gets its id, and an unexpected exception is
+    # logged with it and answered without its text (which may name the server's files or data)
+    app.add_middleware(RequestIds, on_internal=lambda: metrics.inc("sceneloc_rejected_total", "500", "internal"))
 
     @app.get("/healthz", response_model=HealthResponse, tags=["service"])
     async def healthz() -> dict:
@@ -211,6 +215,45 @@ def create_app(scenes: dict[str, Scene], config: ServeConfig, workers: int, thre
 
     app.state.metrics, app.state.sessions = metrics, sessions  # for tests and embedding
     return app
+
+
+class RequestIds:
+    """ASGI middleware: a request id (uuid4 hex) for every HTTP request, in ``request.state.request_id`` and in
+    every answer's ``X-Request-ID`` header. An exception no route turned into an error answer is logged
+    (``logger.exception``: the traceback) under that id, and the client gets 500 ``internal`` with the id only."""
+
+    def __init__(self, app, on_internal: Callable[[], None] = lambda: None):
+        self.app, self.on_internal = app, on_internal
+
+    async def __call__(self, scope, receive, send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        rid = uuid.uuid4().hex
+        scope.setdefault("state", {})["request_id"] = rid
+        started = False
+
+        async def send_with_id(message) -> None:
+            nonlocal started
+            if message["type"] == "http.response.start":
+                started = True
+                MutableHeaders(scope=message).append(REQUEST_ID_HEADER, rid)
+            await send(message)
+
+        try:
+            await self.app(scope, receive, send_with_id)
+        except Exception:
+            logger.exception("request %s (%s %s) failed", rid, scope.get("method"), scope.get("path"))
+            self.on_internal()
+            if started:  # half an answer is out: only closing the connection is left (uvicorn does)
+                raise
+            await JSONResponse({"error": "internal", "message": f"internal error (request id {rid}: the service's "
+                                f"log has the details)", "request_id": rid}, 500,
+                               headers={REQUEST_ID_HEADER: rid})(scope, receive, send)
+
+
+def _request_id(request: Request) -> str | None:
+    return getattr(request.state, "request_id", None)
 
 
 def _run_query(scene: Scene, body: bytes, media_type: str | None, params: LocalizeParams, name: str,

@@ -158,5 +158,7 @@ class ErrorResponse(BaseModel):
     """Every error answer: a code to branch on and one line for people."""
 
     error: str = Field(description="e.g. not_an_image, truncated, too_many_pixels, unknown_scene, bad_intrinsics, "
-                       "unsupported_media_type, queue_full, unauthorized, timeout")
+                       "unsupported_media_type, queue_full, unauthorized, timeout, internal")
     message: str
+    request_id: str | None = Field(None, description="the request's id, as in the X-Request-ID header; the service's "
+                                   "log names a failed request by it")

@@ -1,6 +1,7 @@
 """``sceneloc serve``: load the scenes, size the worker threads to the cores, run uvicorn."""
 from __future__ import annotations
 
+import logging
 import socket
 import sys
 from dataclasses import dataclass, field
@@ -61,6 +62,17 @@ def build_service(model_or_dir: str | Path, config: ServeConfig) -> Service:
     uv = uvicorn.Config(app, host=config.host, port=config.port, limit_concurrency=config.max_connections,
                         access_log=config.access_log, log_level="info", server_header=False)
     return Service(scenes, uvicorn.Server(uv), workers, threads, blas_limit)
+
+
+def log_to_stderr() -> None:
+    """The service's own log (``sceneloc.serve``: a failed request's traceback under its request id) on stderr,
+    beside uvicorn's; once per process."""
+    log = logging.getLogger("sceneloc.serve")
+    if not log.handlers:
+        handler = logging.StreamHandler(sys.stderr)
+        handler.setFormatter(logging.Formatter("%(asctime)s sceneloc serve: %(levelname)s: %(message)s"))
+        log.addHandler(handler)
+        log.setLevel(logging.INFO)
 
 
 def listen_socket(host: str, port: int) -> socket.socket:

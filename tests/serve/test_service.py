@@ -3,6 +3,7 @@ HTTP through httpx. Poses are checked against the frames' ground truth and again
 every bad input gets its 4xx JSON error, and the service still answers right after all of them (the last test)."""
 import asyncio
 import json
+import logging
 import socket
 import struct
 import threading
@@ -413,3 +414,35 @@ def test_service_errors_reach_the_client_and_the_cli(svc, tmp_path, capsys):
         with pytest.raises(ServiceError) as e:
             c.health()
         assert e.value.code == "unreachable"
+
+
+def test_an_internal_error_is_logged_with_its_request_id_and_not_echoed(small_model, tiny_scene, caplog,
+                                                                        monkeypatch):
+    secret = "/srv/private/scene-data: disk quota"
+    with running(small_model) as (url, service):
+        def broken(*args, **kwargs):
+            raise RuntimeError(secret)
+
+        png = load_scene(tiny_scene).train[7].color_path.read_bytes()
+        ok = httpx.post(f"{url}/v1/scenes/small/localize", content=png, headers={"Content-Type": "image/png"})
+        assert ok.status_code == 200 and len(ok.headers["X-Request-ID"]) == 32  # every answer has its id
+        bad = httpx.post(f"{url}/v1/scenes/small/localize", content=b"", headers={"Content-Type": "image/png"})
+        assert bad.status_code == 400 and bad.json()["error"] == "empty" and bad.json()["message"]  # 4xx say why
+        assert bad.json()["request_id"] == bad.headers["X-Request-ID"] != ok.headers["X-Request-ID"]
+        monkeypatch.setattr(service.scenes["small"].localizer, "localize", broken)
+        caplog.set_level(logging.ERROR, logger="sceneloc.serve")
+        r = httpx.post(f"{url}/v1/scenes/small/localize", content=png, headers={"Content-Type": "image/png"})
+        rid = r.headers["X-Request-ID"]
+        assert r.status_code == 500 and r.json() == {"error": "internal", "request_id": rid,
+                                                     "message": f"internal error (request id {rid}: the service's "
+                                                                "log has the details)"}
+        assert secret not in r.text and "RuntimeError" not in r.text
+        logged = [rec for rec in caplog.records if rec.name == "sceneloc.serve" and rid in rec.getMessage()]
+        assert len(logged) == 1 and logged[0].exc_info is not None
+        assert secret in caplog.text and "Traceback" in caplog.text and "in broken" in caplog.text
+        with Client(url) as c:
+            with pytest.raises(ServiceError) as e:
+                c.localize(png, scene="small", media_type="image/png")
+        assert e.value.status == 500 and e.value.code == "internal" and len(e.value.request_id) == 32
+        assert e.value.request_id in str(e.value) and secret not in str(e.value)
+        assert f"request {e.value.request_id} " in caplog.text  # the client's id finds the traceback
