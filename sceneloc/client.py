@@ -66,11 +66,14 @@ class Client:
 
     def localize(self, image: str | Path | bytes, scene: str | None = None, session: str | None = None,
                  intrinsics: Sequence[float] | None = None, focal: float | None = None, fov_deg: float | None = None,
-                 name: str | None = None, media_type: str | None = None) -> dict:
+                 name: str | None = None, media_type: str | None = None,
+                 scene_size: tuple[int, int] | None = None) -> dict:
         """Localize one image: a file path, or JPEG/PNG bytes. ``scene``: needed where the service has several.
         ``intrinsics``: (fx, fy, cx, cy) in pixels of the image; or ``focal`` (pixels) or ``fov_deg`` (horizontal),
         principal point at the centre; none: the service's defaults (EXIF, the model's camera). ``session``: the
-        same id for consecutive frames of one camera, so that the service tracks it."""
+        same id for consecutive frames of one camera, so that the service tracks it. ``scene_size`` (width,
+        height): ``intrinsics`` are then the calibration of the image's scene at that size (a 7-Scenes scene's), which
+        the service uses as ``sceneloc localize`` uses a scene's: after the map's camera, scaled to the image."""
         if isinstance(image, (str, Path)):
             path = Path(image)
             try:
@@ -86,6 +89,10 @@ class Client:
             if len(intrinsics) != 4:
                 raise InputError(f"intrinsics {tuple(intrinsics)}: expected fx, fy, cx, cy")
             params.update(zip(("fx", "fy", "cx", "cy"), map(float, intrinsics)))
+        if scene_size is not None:
+            if intrinsics is None:
+                raise InputError("scene_size: goes with the scene's intrinsics (fx, fy, cx, cy)")
+            params.update(scene_width=int(scene_size[0]), scene_height=int(scene_size[1]))
         if focal is not None:
             params["focal"] = float(focal)
         if fov_deg is not None:

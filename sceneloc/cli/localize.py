@@ -25,7 +25,7 @@ from sceneloc.localization.localizer import (
     Localizer,
 )
 from sceneloc.localization.output import selection_json, table, to_json, txt_lines
-from sceneloc.localization.queries import CameraOption, gather_queries, parse_intrinsics
+from sceneloc.localization.queries import CameraOption, Query, gather_queries, parse_intrinsics
 from sceneloc.localization.selection import DEFAULT_TOP_K, SceneSelector
 from sceneloc.localization.tracking import localize_sequence
 
@@ -162,8 +162,8 @@ def _on_server(args, queries, show: bool) -> tuple[list[LocalizationResult], tup
     with Client(args.server, token=args.token) as client:
         for q in tqdm(queries, desc="localize", unit="img", disable=not show):
             try:
-                answer = client.localize(q.path, scene=args.model, session=session, intrinsics=intrinsics,
-                                         focal=args.focal, name=q.name)
+                answer = client.localize(q.path, scene=args.model, session=session, name=q.name,
+                                         **_camera_for(q, intrinsics, args.focal))
             except ServiceError as e:
                 if e.status not in (400, 413, 422):
                     raise
@@ -177,6 +177,16 @@ def _on_server(args, queries, show: bool) -> tuple[list[LocalizationResult], tup
         if session and any(not r.bad_input for r in results):
             client.close_session(session, scene=args.model)
     return results, tuple(meta.values())
+
+
+def _camera_for(q: Query, intrinsics: list[float] | None, focal: float | None) -> dict:
+    """What the service needs to find the image's intrinsics as the local path would: the command line's, else the
+    calibration of a 7-Scenes scene the image is a frame of (which the service weighs as a scene's, not as given)."""
+    if intrinsics is not None or focal is not None or q.scene_K is None:
+        return {"intrinsics": intrinsics, "focal": focal}
+    K = q.scene_K
+    return {"intrinsics": [float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])],
+            "scene_size": q.scene_size}
 
 
 def _run_selection(args, queries, options: dict, fmt: str, show: bool) -> int:

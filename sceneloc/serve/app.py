@@ -271,13 +271,19 @@ def _run_query(scene: Scene, body: bytes, media_type: str | None, params: Locali
             check_intrinsics(K, w, h, f"{name}: intrinsics (given)")
         except InputError as e:
             raise ApiError(400, "bad_intrinsics", str(e)) from None
+    query = params.scene_query(name)  # a scene's calibration: the localizer weighs it as for a file of that scene
+    if query is not None:
+        try:
+            check_intrinsics(query.scene_K, *query.scene_size, f"{name}: intrinsics (scene)")
+        except InputError as e:
+            raise ApiError(400, "bad_intrinsics", str(e)) from None
     loc = scene.localizer
     new = False
     if params.session:
         track, new = sessions.get(scene.name, params.session)
-        res = track.localize(loc, image, K=K, name=name)
+        res = track.localize(loc, image, K=K, name=name, query=query)
     else:
-        res = loc.localize(image, K=K, name=name)
+        res = loc.localize(image, K=K, name=name, query=query)
     if res.bad_input:  # e.g. no intrinsics for this image's aspect ratio
         raise ApiError(400, "bad_input", res.reason)
     doc = to_json([res], scene.path.name, loc.threshold_px, loc.precision, loc.refine)
@@ -360,6 +366,7 @@ def _request_body_spec(config: ServeConfig) -> dict:
     form = {"type": "object", "required": ["image"],
             "properties": {"image": {"type": "string", "format": "binary", "description": "JPEG or PNG"},
                            **{k: {"type": "number"} for k in ("fx", "fy", "cx", "cy", "focal", "fov")},
+                           **{k: {"type": "integer"} for k in ("scene_width", "scene_height")},
                            "session": {"type": "string"}, "name": {"type": "string"}}}
     return {"requestBody": {
         "required": True,

@@ -3,11 +3,13 @@ describes what the service really takes and gives (docs/formats/http_api.md)."""
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from sceneloc.geometry import intrinsics_matrix
+from sceneloc.localization.queries import Query
 from sceneloc.serve.sessions import SESSION_ID
 
 _positive = {"gt": 0, "allow_inf_nan": False}
@@ -28,6 +30,11 @@ class LocalizeParams(BaseModel):
                                 **_positive)
     fov: float | None = Field(None, description="horizontal field of view in degrees, principal point at the centre",
                               gt=0, lt=180, allow_inf_nan=False)
+    scene_width: int | None = Field(None, description="with scene_height: fx, fy, cx, cy are the calibration of the "
+                                    "image's scene at this size (a 7-Scenes scene's camera), used as `sceneloc "
+                                    "localize` uses it: scaled to the image, after the map's camera, before EXIF",
+                                    gt=0, le=100_000)
+    scene_height: int | None = Field(None, description="with scene_width", gt=0, le=100_000)
     session: str | None = Field(None, description="a client's id for consecutive frames of one camera: the service "
                                 "then tracks it with a motion prior", pattern=SESSION_ID.pattern, max_length=128)
     name: str | None = Field(None, description="the image's name in the answer (default: the upload's file name, "
@@ -40,10 +47,23 @@ class LocalizeParams(BaseModel):
             raise ValueError("give all of fx, fy, cx, cy, or none of them")
         if sum((all(full), self.focal is not None, self.fov is not None)) > 1:
             raise ValueError("give one of fx/fy/cx/cy, focal or fov")
+        scene = [v is not None for v in (self.scene_width, self.scene_height)]
+        if any(scene) and not (all(scene) and all(full)):
+            raise ValueError("scene_width and scene_height go together, with fx, fy, cx, cy")
         return self
 
+    def scene_query(self, name: str) -> Query | None:
+        """The query that carries the scene's calibration (fx..cy at scene_width x scene_height), or None."""
+        if self.scene_width is None:
+            return None
+        return Query(name, Path(name), intrinsics_matrix(self.fx, self.fy, self.cx, self.cy),
+                     (self.scene_width, self.scene_height))
+
     def K_for(self, width: int, height: int) -> np.ndarray | None:
-        """The intrinsics the parameters give for an image of this size, or None (the model's defaults apply)."""
+        """The intrinsics the parameters give for an image of this size, or None (the model's defaults apply, a
+        scene's calibration among them: :meth:`scene_query`)."""
+        if self.scene_width is not None:
+            return None
         if self.fx is not None:
             return intrinsics_matrix(self.fx, self.fy, self.cx, self.cy)
         if self.focal is not None:
@@ -64,7 +84,7 @@ class Intrinsics(BaseModel):
     fy: float
     cx: float
     cy: float
-    source: str = Field(description="given (by the request), map, exif or model")
+    source: str = Field(description="given (by the request), map, scene (scene_width/scene_height), exif or model")
 
 
 class ResultRecord(BaseModel):

@@ -73,3 +73,4 @@ def test_a_lens_is_built_once_by_threads_that_meet_it_at_once(monkeypatch):
     with ThreadPoolExecutor(THREADS) as pool:
         out = list(pool.map(run, range(THREADS)))
     assert len(builds) == 1 and all(np.array_equal(out[0], o) for o in out)
+

@@ -446,3 +446,30 @@ def test_an_internal_error_is_logged_with_its_request_id_and_not_echoed(small_mo
         assert e.value.status == 500 and e.value.code == "internal" and len(e.value.request_id) == 32
         assert e.value.request_id in str(e.value) and secret not in str(e.value)
         assert f"request {e.value.request_id} " in caplog.text  # the client's id finds the traceback
+
+
+def test_a_scene_frame_gets_the_same_pose_through_the_service_as_here(svc, tiny_scene, tmp_path, capsys):
+    """``--server`` sends a 7-Scenes frame's calibration as the local path finds it (scene_K), so the service
+    solves it with the same intrinsics: the same pose. The copy's calibration is not the model's, or the model's
+    own camera would give the same pose by chance."""
+    import shutil
+
+    scene_dir = tmp_path / "room"
+    shutil.copytree(tiny_scene, scene_dir)
+    K = svc.scene.K.copy()
+    K[0, 0] *= 1.06
+    K[1, 1] *= 1.06
+    K[0, 2] += 1.5
+    np.savetxt(scene_dir / "intrinsics.txt", K)
+    frames = [str(scene_dir / f.color_path.relative_to(tiny_scene)) for f in svc.scene.test[::10]]
+    assert cli_main(["localize", str(svc.model), *frames, "--format", "json", "--device", "cpu"]) == 0
+    here = json.loads(capsys.readouterr().out)["results"]
+    assert cli_main(["localize", "small", *frames, "--server", svc.url, "--token", TOKEN, "--format", "json"]) == 0
+    there = json.loads(capsys.readouterr().out)["results"]
+    assert any(r["status"] == "ok" for r in here)
+    for a, b in zip(here, there, strict=True):
+        assert a["intrinsics"] == b["intrinsics"] and a["intrinsics"]["source"] == "scene"
+        assert np.isclose(a["intrinsics"]["fx"], K[0, 0])
+        assert (a["status"], a["inliers"]) == (b["status"], b["inliers"])
+        if a["status"] == "ok":
+            assert np.abs(_cam_from_world(a) - _cam_from_world(b)).max() < 1e-6
