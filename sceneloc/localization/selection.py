@@ -62,7 +62,7 @@ def model_files(models_dir: str | Path) -> dict[str, Path]:
         warn(line)
     if not found:
         more = f" ({len(skipped)} other *.pt* files skipped, see above)" if skipped else ""
-        raise InputError(f"{models_dir}: no complete model files (*.pt) in the folder{more}")
+        raise InputError(f"{models_dir}: no model files (complete *.pt files) in the folder{more}")
     return {p.stem: p for p in found}
 
 

@@ -47,7 +47,7 @@ def model_files(model_or_dir: str | Path) -> list[Path]:
             warn(line)
         if not files:
             more = f" ({len(skipped)} other *.pt* files skipped, see above)" if skipped else ""
-            raise InputError(f"{p}: folder holds no complete model files (*.pt){more}")
+            raise InputError(f"{p}: folder holds no model files (complete *.pt files){more}")
     elif p.is_file():
         files = [p]
     else:

@@ -77,7 +77,7 @@ def test_selection_takes_complete_models_only_and_names_the_others(small_model, 
     (folder / "room.pt").unlink()
     with pytest.raises(InputError) as e:
         model_files(folder)
-    assert "no complete model files" in str(e.value) and "\n" not in str(e.value)
+    assert "no model files (complete" in str(e.value) and "\n" not in str(e.value)
 
 
 def test_a_file_is_a_model_by_content(small_model, tmp_path):

@@ -244,7 +244,7 @@ def test_a_folder_serves_complete_models_only_and_names_the_others(small_model, 
     assert len(err) == 2 and f"{folder / 'cut.pt'}: skipped: not a sceneloc model file" in err[0]
     assert f"{folder / 'room.pt.validate.pt'}: skipped: a validation copy" in err[1]
     (folder / "room.pt").unlink()
-    with pytest.raises(InputError, match="no complete model files"):
+    with pytest.raises(InputError, match="no model files"):
         build_service(folder, ServeConfig(workers=1, threads=1))
 
 
