@@ -22,15 +22,20 @@ import httpx
 from sceneloc.errors import InputError
 
 TOKEN_ENV = "SCENELOC_TOKEN"
+REQUEST_ID_HEADER = "X-Request-ID"  # sceneloc.serve.app's: the client needs no FastAPI
 _SUFFIX_TYPES = {".jpg": "image/jpeg", ".jpeg": "image/jpeg", ".png": "image/png"}
 
 
 class ServiceError(InputError):
-    """An error answer of the service (``status``, ``code``, ``message``), or no answer at all (``status`` 0)."""
+    """An error answer of the service (``status``, ``code``, ``message``), or no answer at all (``status`` 0);
+    ``request_id`` is the id the service's log names the request by (its X-Request-ID), None without an answer."""
 
-    def __init__(self, status: int, code: str, message: str, retry_after_s: float | None = None):
-        super().__init__(f"{message} (HTTP {status}, {code})" if status else message)
+    def __init__(self, status: int, code: str, message: str, retry_after_s: float | None = None,
+                 request_id: str | None = None):
+        rid = f", request id {request_id}" if request_id else ""
+        super().__init__(f"{message} (HTTP {status}, {code}{rid})" if status else message)
         self.status, self.code, self.message, self.retry_after_s = status, code, message, retry_after_s
+        self.request_id = request_id
 
 
 class Client:
@@ -61,11 +66,14 @@ class Client:
 
     def localize(self, image: str | Path | bytes, scene: str | None = None, session: str | None = None,
                  intrinsics: Sequence[float] | None = None, focal: float | None = None, fov_deg: float | None = None,
-                 name: str | None = None, media_type: str | None = None) -> dict:
+                 name: str | None = None, media_type: str | None = None,
+                 scene_size: tuple[int, int] | None = None) -> dict:
         """Localize one image: a file path, or JPEG/PNG bytes. ``scene``: needed where the service has several.
         ``intrinsics``: (fx, fy, cx, cy) in pixels of the image; or ``focal`` (pixels) or ``fov_deg`` (horizontal),
         principal point at the centre; none: the service's defaults (EXIF, the model's camera). ``session``: the
-        same id for consecutive frames of one camera, so that the service tracks it."""
+        same id for consecutive frames of one camera, so that the service tracks it. ``scene_size`` (width,
+        height): ``intrinsics`` are then the calibration of the image's scene at that size (a 7-Scenes scene's), which
+        the service uses as ``sceneloc localize`` uses a scene's: after the map's camera, scaled to the image."""
         if isinstance(image, (str, Path)):
             path = Path(image)
             try:
@@ -81,6 +89,10 @@ class Client:
             if len(intrinsics) != 4:
                 raise InputError(f"intrinsics {tuple(intrinsics)}: expected fx, fy, cx, cy")
             params.update(zip(("fx", "fy", "cx", "cy"), map(float, intrinsics)))
+        if scene_size is not None:
+            if intrinsics is None:
+                raise InputError("scene_size: goes with the scene's intrinsics (fx, fy, cx, cy)")
+            params.update(scene_width=int(scene_size[0]), scene_height=int(scene_size[1]))
         if focal is not None:
             params["focal"] = float(focal)
         if fov_deg is not None:
@@ -123,7 +135,8 @@ class Client:
         if r.status_code >= 400:
             raise ServiceError(r.status_code, body.get("error", "http_error"),
                                body.get("message", r.text[:200] or r.reason_phrase),
-                               _retry_after(r) if r.status_code == 503 else None)
+                               _retry_after(r) if r.status_code == 503 else None,
+                               body.get("request_id") or r.headers.get(REQUEST_ID_HEADER))
         return body
 
 

@@ -11,7 +11,7 @@ slower per photo than the table.
 """
 from __future__ import annotations
 
-import functools
+import threading
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -36,6 +36,9 @@ class MapCamera:
     params: list[float]
     images: int = 0
     _tables: tuple | None = field(default=None, repr=False)
+    _cameras: tuple | None = field(default=None, repr=False)
+    # the cameras and the tables are built once under it: a service's workers undistort at once
+    _lock: threading.Lock = field(default_factory=threading.Lock, repr=False, compare=False)
 
     @classmethod
     def from_meta(cls, d: dict) -> MapCamera:
@@ -46,13 +49,17 @@ class MapCamera:
     def distorted(self) -> bool:
         return self.model not in UNDISTORTED_MODELS
 
-    @functools.cached_property
+    @property
     def cameras(self) -> tuple[pycolmap.Camera, pycolmap.Camera]:
-        """(this lens as a pycolmap camera, the pinhole camera of its undistorted images)."""
-        cam = pycolmap.Camera(model=self.model, width=self.width, height=self.height, params=self.params)
-        if not self.distorted:
-            return cam, cam
-        return cam, undistorted_pinhole(self.model, self.width, self.height, self.params)
+        """(this lens as a pycolmap camera, the pinhole camera of its undistorted images), built once."""
+        if self._cameras is None:
+            with self._lock:
+                if self._cameras is None:
+                    cam = pycolmap.Camera(model=self.model, width=self.width, height=self.height, params=self.params)
+                    pin = cam if not self.distorted else undistorted_pinhole(self.model, self.width, self.height,
+                                                                             self.params)
+                    self._cameras = (cam, pin)
+        return self._cameras
 
     @property
     def K(self) -> np.ndarray:
@@ -69,8 +76,10 @@ class MapCamera:
         if not self.distorted:
             return rgb
         if self._tables is None:
-            _, map_x, map_y = undistortion_maps(self.model, self.width, self.height, self.params)
-            self._tables = cv2.convertMaps(map_x, map_y, cv2.CV_16SC2)
+            with self._lock:
+                if self._tables is None:
+                    _, map_x, map_y = undistortion_maps(self.model, self.width, self.height, self.params)
+                    self._tables = cv2.convertMaps(map_x, map_y, cv2.CV_16SC2)
         return cv2.remap(rgb, *self._tables, interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
 
 

@@ -3,6 +3,7 @@ HTTP through httpx. Poses are checked against the frames' ground truth and again
 every bad input gets its 4xx JSON error, and the service still answers right after all of them (the last test)."""
 import asyncio
 import json
+import logging
 import socket
 import struct
 import threading
@@ -19,6 +20,7 @@ import torch
 
 from sceneloc.cli.main import main as cli_main
 from sceneloc.client import Client, ServiceError
+from sceneloc.errors import InputError
 from sceneloc.geometry import invert_rigid, make_rigid, matrix_from_quat_wxyz, pose_error
 from sceneloc.localization.localizer import PRIOR_MAX_ROTATION_RAD, Localizer
 from sceneloc.localization.tracking import Track
@@ -229,6 +231,23 @@ def test_a_folder_serves_each_model_as_a_scene(small_model, kf_model, kf_scene, 
         assert r.status_code == 404 and "room, tiny" in r.json()["message"]
 
 
+def test_a_folder_serves_complete_models_only_and_names_the_others(small_model, tmp_path, capsys):
+    folder = tmp_path / "models"
+    folder.mkdir()
+    data = small_model.read_bytes()
+    (folder / "room.pt").write_bytes(data)
+    (folder / "cut.pt").write_bytes(data[:len(data) // 2])  # truncated
+    (folder / "room.pt.validate.pt").write_bytes(data)  # an interrupted older training's side file
+    with running(folder) as (url, _):
+        assert [s["name"] for s in httpx.get(f"{url}/v1/scenes").json()["scenes"]] == ["room"]
+    err = [line for line in capsys.readouterr().err.splitlines() if line.startswith("sceneloc: warning:")]
+    assert len(err) == 2 and f"{folder / 'cut.pt'}: skipped: not a sceneloc model file" in err[0]
+    assert f"{folder / 'room.pt.validate.pt'}: skipped: a validation copy" in err[1]
+    (folder / "room.pt").unlink()
+    with pytest.raises(InputError, match="no model files"):
+        build_service(folder, ServeConfig(workers=1, threads=1))
+
+
 # --- bad input --------------------------------------------------------------------------------------
 
 def _bomb_png(w: int, h: int) -> bytes:
@@ -395,3 +414,62 @@ def test_service_errors_reach_the_client_and_the_cli(svc, tmp_path, capsys):
         with pytest.raises(ServiceError) as e:
             c.health()
         assert e.value.code == "unreachable"
+
+
+def test_an_internal_error_is_logged_with_its_request_id_and_not_echoed(small_model, tiny_scene, caplog,
+                                                                        monkeypatch):
+    secret = "/srv/private/scene-data: disk quota"
+    with running(small_model) as (url, service):
+        def broken(*args, **kwargs):
+            raise RuntimeError(secret)
+
+        png = load_scene(tiny_scene).train[7].color_path.read_bytes()
+        ok = httpx.post(f"{url}/v1/scenes/small/localize", content=png, headers={"Content-Type": "image/png"})
+        assert ok.status_code == 200 and len(ok.headers["X-Request-ID"]) == 32  # every answer has its id
+        bad = httpx.post(f"{url}/v1/scenes/small/localize", content=b"", headers={"Content-Type": "image/png"})
+        assert bad.status_code == 400 and bad.json()["error"] == "empty" and bad.json()["message"]  # 4xx say why
+        assert bad.json()["request_id"] == bad.headers["X-Request-ID"] != ok.headers["X-Request-ID"]
+        monkeypatch.setattr(service.scenes["small"].localizer, "localize", broken)
+        caplog.set_level(logging.ERROR, logger="sceneloc.serve")
+        r = httpx.post(f"{url}/v1/scenes/small/localize", content=png, headers={"Content-Type": "image/png"})
+        rid = r.headers["X-Request-ID"]
+        assert r.status_code == 500 and r.json() == {"error": "internal", "request_id": rid,
+                                                     "message": f"internal error (request id {rid}: the service's "
+                                                                "log has the details)"}
+        assert secret not in r.text and "RuntimeError" not in r.text
+        logged = [rec for rec in caplog.records if rec.name == "sceneloc.serve" and rid in rec.getMessage()]
+        assert len(logged) == 1 and logged[0].exc_info is not None
+        assert secret in caplog.text and "Traceback" in caplog.text and "in broken" in caplog.text
+        with Client(url) as c:
+            with pytest.raises(ServiceError) as e:
+                c.localize(png, scene="small", media_type="image/png")
+        assert e.value.status == 500 and e.value.code == "internal" and len(e.value.request_id) == 32
+        assert e.value.request_id in str(e.value) and secret not in str(e.value)
+        assert f"request {e.value.request_id} " in caplog.text  # the client's id finds the traceback
+
+
+def test_a_scene_frame_gets_the_same_pose_through_the_service_as_here(svc, tiny_scene, tmp_path, capsys):
+    """``--server`` sends a 7-Scenes frame's calibration as the local path finds it (scene_K), so the service
+    solves it with the same intrinsics: the same pose. The copy's calibration is not the model's, or the model's
+    own camera would give the same pose by chance."""
+    import shutil
+
+    scene_dir = tmp_path / "room"
+    shutil.copytree(tiny_scene, scene_dir)
+    K = svc.scene.K.copy()
+    K[0, 0] *= 1.06
+    K[1, 1] *= 1.06
+    K[0, 2] += 1.5
+    np.savetxt(scene_dir / "intrinsics.txt", K)
+    frames = [str(scene_dir / f.color_path.relative_to(tiny_scene)) for f in svc.scene.test[::10]]
+    assert cli_main(["localize", str(svc.model), *frames, "--format", "json", "--device", "cpu"]) == 0
+    here = json.loads(capsys.readouterr().out)["results"]
+    assert cli_main(["localize", "small", *frames, "--server", svc.url, "--token", TOKEN, "--format", "json"]) == 0
+    there = json.loads(capsys.readouterr().out)["results"]
+    assert any(r["status"] == "ok" for r in here)
+    for a, b in zip(here, there, strict=True):
+        assert a["intrinsics"] == b["intrinsics"] and a["intrinsics"]["source"] == "scene"
+        assert np.isclose(a["intrinsics"]["fx"], K[0, 0])
+        assert (a["status"], a["inliers"]) == (b["status"], b["inliers"])
+        if a["status"] == "ok":
+            assert np.abs(_cam_from_world(a) - _cam_from_world(b)).max() < 1e-6
