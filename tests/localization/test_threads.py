@@ -61,7 +61,7 @@ def test_four_threads_give_the_serial_poses_and_leave_blas_as_it_was(small_model
 
 
 def test_a_lens_is_built_once_by_threads_that_meet_it_at_once(monkeypatch):
-    builds = _counted(monkeypatch, lens.MapCamera, "_remap_tables")
+    builds = _counted(monkeypatch, lens, "undistortion_maps")
     cam = MapCamera("OPENCV", 64, 48, [50.0, 50.0, 32.0, 24.0, -0.2, 0.05, 0.0, 0.0])
     rgb = np.full((48, 64, 3), 128, np.uint8)
     gate = threading.Barrier(THREADS)
