@@ -72,3 +72,21 @@ def kf_model(kf_scene, tmp_path_factory) -> Path:
     save_model(path, net, {"arch": arch, "train_size": [scene.width, scene.height], "K": scene.K.tolist()},
                keyframes=kf)
     return path
+
+
+# the smallest budget whose model localizes kf_scene's test frames ok within 2 cm (19 of 20 frames at seeds 0 and 1,
+# 65 s on one thread of a busy 2-core AMD EPYC; 600 iterations left 8 of 20 unconfirmed)
+TRAINED_KF_ITERATIONS = 1200
+
+
+@pytest.fixture(scope="session")
+def trained_kf_model(kf_scene, tmp_path_factory) -> Path:
+    """The real trainer's model of ``kf_scene`` with its keyframes: its network agrees with the keyframes' poses, so
+    poses pass the trust rules (:mod:`sceneloc.localization.trust`) and tests can check them against ground truth.
+    One thread, so that its weights do not depend on the machine's cores."""
+    import sceneloc
+
+    path = tmp_path_factory.mktemp("trained_kf") / "room.pt"
+    sceneloc.train(kf_scene, path, minutes=None, iterations=TRAINED_KF_ITERATIONS, seed=0, crop=64, batch=8,
+                   device="cpu", threads=1, progress=False)
+    return path

@@ -22,14 +22,14 @@ from sceneloc.errors import InputError
 from sceneloc.network.model_file import read_model_payload
 from sceneloc.scenes.synthetic import synth_scene
 
-ray = pytest.importorskip("ray")
-
 ROOM = dict(frames=12, train_seqs=2, test_seqs=1, width=160, height=120, progress=False, workers=1)
 
 
 @pytest.fixture(scope="module")
 def cluster():
-    """A Ray cluster of this machine with 2 CPUs (so 2 one-core tasks run side by side); always shut down."""
+    """A Ray cluster of this machine with 2 CPUs (so 2 one-core tasks run side by side); always shut down. Only the
+    tests that take it skip where ray is absent: the pure ones run anyway."""
+    ray = pytest.importorskip("ray")
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, configure_logging=False)
     try:
         yield ray.get_runtime_context().gcs_address

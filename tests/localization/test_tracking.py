@@ -8,10 +8,11 @@ import numpy as np
 import pytest
 
 from sceneloc.cli.main import main as cli_main
-from sceneloc.geometry import intrinsics_matrix, invert_rigid, make_rigid, pose_error
-from sceneloc.localization.localizer import LocalizationResult, Localizer
+from sceneloc.geometry import intrinsics_matrix, invert_rigid, make_rigid, matrix_from_quat_wxyz, pose_error
+from sceneloc.localization.localizer import PRIOR_MAX_ROTATION_RAD, LocalizationResult, Localizer
 from sceneloc.localization.queries import gather_queries
 from sceneloc.localization.tracking import MAX_MISSES, Track, localize_sequence
+from sceneloc.localization.trust import MIN_NETWORK_AGREEMENT
 from sceneloc.scenes.sevenscenes import load_scene
 from sceneloc.scenes.synthetic import make_room, make_trajectory, render
 
@@ -88,11 +89,11 @@ def test_a_prior_that_keeps_disagreeing_is_tried_less_often():
     assert loc.priors == [False, True, True, False, True, True]
 
 
-def test_keyframe_model_tracks_a_sequence_from_the_keyframes_near_the_prior(kf_model, video, tmp_path):
+def test_keyframe_model_tracks_a_sequence_from_the_keyframes_near_the_prior(trained_kf_model, video, tmp_path):
     folder, gt = video
-    # the tracking mechanics with this briefly trained model's keyframes, before the trust rules (its network does
-    # not agree with them yet: sceneloc/localization/trust.py)
-    loc = Localizer(kf_model, device="cpu", trust=False)
+    # the trained model's network agrees with its keyframes: every pose passes the trust rules
+    # (sceneloc/localization/trust.py), and the keyframes lifted with depth put it within a centimetre
+    loc = Localizer(trained_kf_model, device="cpu")
     queries = gather_queries([str(folder)])
     results = list(localize_sequence(loc, queries))
     assert not results[0].prior_used and not results[0].fallback  # nothing to predict from yet
@@ -101,39 +102,54 @@ def test_keyframe_model_tracks_a_sequence_from_the_keyframes_near_the_prior(kf_m
     for q, r, T in zip(queries, results, gt):
         assert r.ok, r.reason
         dt, dr = pose_error(r.cam_from_world, T)
-        assert dt < 0.01 and np.degrees(dr) < 0.5, (q.name, dt, np.degrees(dr))  # keyframes lifted with depth
+        assert dt < 0.01 and np.degrees(dr) < 0.5, (q.name, dt, np.degrees(dr))
+        assert r.network_agreement >= MIN_NETWORK_AGREEMENT, (q.name, r.network_agreement)
         if r.prior_used:
             # the keyframes near the prior gave the pose, and the network's cells were counted against it (the
             # verdict's independent evidence), without RANSAC or retrieval
             assert r.points > 0 and r.time_ms_network > 0 and r.time_ms_ransac == 0 and r.refinement == "keyframes"
             assert r.keyframe_mode == "prior" and not r.fallback
 
-    # the same offline through the CLI
+    # the same offline through the CLI: the same poses, the same priors used
     out = tmp_path / "seq.json"
-    assert cli_main(["localize", str(kf_model), str(folder), "--sequence", "--out", str(out),
+    assert cli_main(["localize", str(trained_kf_model), str(folder), "--sequence", "--out", str(out),
                      "--device", "cpu"]) == 0
     doc = json.loads(out.read_text())
-    trusted = list(localize_sequence(Localizer(kf_model, device="cpu"), gather_queries([str(folder)])))
-    assert [r["prior_used"] for r in doc["results"]] == [r.prior_used for r in trusted]
-    assert [r["status"] for r in doc["results"]] == [r.status for r in trusted]
+    assert [r["prior_used"] for r in doc["results"]] == [r.prior_used for r in results]
+    for rec, T in zip(doc["results"], gt):
+        assert rec["status"] == "ok", rec["reason"]
+        c = rec["cam_from_world"]
+        dt, dr = pose_error(make_rigid(matrix_from_quat_wxyz(np.array(c["quat_wxyz"])), np.array(c["t"])), T)
+        assert dt < 0.01 and np.degrees(dr) < 0.5, (rec["image"], dt, np.degrees(dr))
 
 
-def test_a_disagreeing_prior_falls_back_to_full_relocalization(kf_scene, kf_model):
+def test_a_disagreeing_prior_falls_back_to_full_relocalization(kf_scene, trained_kf_model):
     scene = load_scene(kf_scene)
-    loc = Localizer(kf_model, device="cpu")
+    loc = Localizer(trained_kf_model, device="cpu")
     f = scene.train[4]
     plain = loc.localize(f.color_path)
+    assert plain.ok, plain.reason
+    dt, dr = pose_error(plain.cam_from_world, f.cam_from_world)
+    assert dt < 0.01 and np.degrees(dr) < 0.5, (dt, np.degrees(dr))
     wrong = loc.localize(f.color_path, prior_cam_from_world=_moved(f.cam_from_world, 1.0, 40.0))
-    assert wrong.fallback and not wrong.prior_used
-    assert wrong.status == plain.status and wrong.keyframe_mode == plain.keyframe_mode
-    if plain.ok:  # the same computation as without a prior
-        assert np.allclose(wrong.cam_from_world, plain.cam_from_world, atol=1e-9)
-    # this untrained network agrees with no keyframe pose, so the verdict refuses a pose from a prior near the truth
+    assert wrong.fallback and not wrong.prior_used and wrong.ok
+    assert wrong.keyframe_mode == plain.keyframe_mode
+    assert np.allclose(wrong.cam_from_world, plain.cam_from_world, atol=1e-9)  # the same computation as without
     near = loc.localize(f.color_path, prior_cam_from_world=_moved(f.cam_from_world, 0.03, 2.0))
+    assert near.ok and near.prior_used and not near.fallback, near.reason
+    dt, dr = pose_error(near.cam_from_world, f.cam_from_world)
+    assert dt < 0.01 and np.degrees(dr) < 0.5
+
+
+def test_an_untrained_network_confirms_no_pose_from_a_prior(kf_scene, kf_model):
+    """The keyframes near a prior close to the truth give its pose, but a network that has not learnt the scene
+    agrees with none of it: the verdict refuses the pose (sceneloc/localization/trust.py)."""
+    f = load_scene(kf_scene).train[4]
+    prior = _moved(f.cam_from_world, 0.03, 2.0)
+    near = Localizer(kf_model, device="cpu").localize(f.color_path, prior_cam_from_world=prior)
     assert not near.ok and not near.prior_used and near.fallback and "unconfirmed" in near.reason
     # ... which the keyframes near that prior give, before the verdict
-    near = Localizer(kf_model, device="cpu", trust=False).localize(
-        f.color_path, prior_cam_from_world=_moved(f.cam_from_world, 0.03, 2.0))
+    near = Localizer(kf_model, device="cpu", trust=False).localize(f.color_path, prior_cam_from_world=prior)
     assert near.prior_used and not near.fallback
     dt, dr = pose_error(near.cam_from_world, f.cam_from_world)
     assert dt < 0.01 and np.degrees(dr) < 0.5
@@ -157,3 +173,54 @@ def test_network_prior_replaces_ransac(tiny_scene, small_model):
         wrong = loc.localize(f.color_path, prior_cam_from_world=_moved(f.cam_from_world, 1.0, 60.0))
         assert wrong.fallback and not wrong.prior_used
         assert np.allclose(wrong.cam_from_world, plain.cam_from_world, atol=1e-9)
+
+
+def test_a_wrong_prior_gives_no_pose_of_its_own(kf_scene, trained_kf_model):
+    """A prior farther from the truth than a prior's pose may stand from it (PRIOR_MAX_SHIFT_SHARE of the scene,
+    PRIOR_MAX_ROTATION_RAD) on the trained keyframe model: no result is ok from the prior (such a pose would be
+    wrong), and where the localizer falls back it gives what the image alone gives."""
+    scene = load_scene(kf_scene)
+    loc = Localizer(trained_kf_model, device="cpu")
+    max_shift = loc._extent.prior_max_shift
+    offsets = [(max_shift + 0.1, 5.0), (1.0, 40.0), (0.05, np.degrees(PRIOR_MAX_ROTATION_RAD) + 10)]
+    fallbacks = 0
+    for f in scene.test[::4]:
+        plain = loc.localize(f.color_path)
+        assert plain.ok, (f.name, plain.reason)  # the comparison below is between poses, not two failures
+        for axis in ((0.6, -0.8, 0.0), (0.0, 0.0, 1.0)):
+            for t_m, deg in offsets:
+                prior = _moved(f.cam_from_world, t_m, deg, axis)
+                r = loc.localize(f.color_path, prior_cam_from_world=prior)
+                assert not (r.ok and r.prior_used), (f.name, t_m, deg, pose_error(r.cam_from_world, f.cam_from_world))
+                if r.fallback:
+                    fallbacks += 1
+                    assert r.status == plain.status and np.allclose(r.cam_from_world, plain.cam_from_world, atol=1e-9)
+                if r.ok:
+                    dt, dr = pose_error(r.cam_from_world, f.cam_from_world)
+                    assert dt < 0.02 and np.degrees(dr) < 1.0, (f.name, t_m, deg, dt, np.degrees(dr))
+    assert fallbacks == 5 * 2 * len(offsets)
+
+
+def test_a_session_whose_prior_drifts_gets_no_pose_from_it(trained_kf_model, video):
+    """The drift of issue 33: a session's prior moved 30 cm / 10 degrees off the camera for a frame. No ok pose may
+    come from that prior: each is either full relocalization's or, where the prior stood, within 2 cm of the truth
+    (the keyframes found the camera despite the prior)."""
+    folder, gt = video
+    loc = Localizer(trained_kf_model, device="cpu")
+    queries = gather_queries([str(folder)])
+    track = Track()
+    for q in queries[:4]:
+        assert track.localize(loc, q.path, name=q.name, query=q).ok
+    assert len(track.history) == 2
+    track.history = [_moved(T, 0.3, 10.0) for T in track.history]  # the drift: the prediction 30 cm / 10 deg off
+    dt, dr = pose_error(track.predict(), gt[4])
+    assert 0.25 < dt < 0.4 and 8 < np.degrees(dr) < 12, (dt, np.degrees(dr))
+    first = True
+    for q, T in zip(queries[4:], gt[4:]):
+        r = track.localize(loc, q.path, name=q.name, query=q)
+        if first:
+            assert r.prior_used or r.fallback  # the localizer got the drifted prior
+            first = False
+        if r.ok:
+            dt, dr = pose_error(r.cam_from_world, T)
+            assert dt < 0.02 and np.degrees(dr) < 1.0, (q.name, r.prior_used, dt, np.degrees(dr))
