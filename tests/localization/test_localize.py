@@ -30,7 +30,7 @@ THRESHOLD = "20"  # px at 640 width: 5 px in these 160x120 images, a model this 
 # --- accuracy and output consistency ---------------------------------------------------------------
 
 @pytest.mark.slow
-def test_training_frames_localize_within_20cm(tiny_scene, small_model):
+def test_training_frames_localize_within_13cm(tiny_scene, small_model):
     scene = load_scene(tiny_scene)
     loc = sceneloc.Localizer(small_model, device="cpu", threshold_px=float(THRESHOLD))
     frames = scene.train[::7]
@@ -42,7 +42,9 @@ def test_training_frames_localize_within_20cm(tiny_scene, small_model):
         errors.append(pose_error(r.cam_from_world, f.cam_from_world))
         assert r.inliers >= 20 and 0 < r.inlier_ratio <= 1 and r.reprojection_error_px < r.threshold_px
     dt = np.array([e[0] for e in errors])
-    assert np.median(dt) < 0.20 and dt.max() < 0.40, dt  # a coarse model: median within 20 cm
+    # a coarse model: on these 9 frames 9.8 cm median, 16.9 cm at most (AMD EPYC, one thread; 8.2 / 23.8 cm over
+    # all 60 training frames)
+    assert np.median(dt) < 0.13 and dt.max() < 0.22, dt
 
 
 @pytest.mark.slow
@@ -121,18 +123,22 @@ def test_other_image_sizes_use_scaled_intrinsics(tiny_scene, small_model):
     assert pose_error(r.cam_from_world, f.cam_from_world)[0] < 0.5
 
 
-def test_trainer_model_through_the_cli(tiny_scene, tmp_path):
-    """The real trainer's model file works end to end (a few iterations: consistency, not accuracy)."""
-    model = tmp_path / "trained.pt"
-    sceneloc.train(tiny_scene, model, minutes=None, iterations=5, supervision="depth", device="cpu", seed=0,
-                   progress=False)
-    r = run_cli("localize", model, tiny_scene / "seq-03", "--out", tmp_path / "o.json", "--device", "cpu")
+def test_trainer_model_through_the_cli(kf_scene, trained_kf_model, tmp_path):
+    """The real trainer's model file (conftest's trained_kf_model) works end to end: its test frames come back ok
+    within 2 cm of the ground truth, or failed with a reason."""
+    r = run_cli("localize", trained_kf_model, kf_scene / "seq-03", "--out", tmp_path / "o.json", "--device", "cpu")
     assert r.returncode == 0, r.stderr
     doc = json.loads((tmp_path / "o.json").read_text())
-    assert len(doc["results"]) == 30 and all(x["image"].endswith(".color.png") for x in doc["results"])
-    for rec in doc["results"]:
-        assert rec["status"] in ("ok", "failed")
+    scene = load_scene(kf_scene)
+    assert [x["image"] for x in doc["results"]] == [str(f.color_path) for f in scene.test]
+    for rec, f in zip(doc["results"], scene.test):
         assert (rec["cam_from_world"] is None) == (rec["status"] == "failed") == bool(rec["reason"])
+        if rec["status"] == "ok":
+            c = rec["cam_from_world"]
+            dt, dr = pose_error(make_rigid(matrix_from_quat_wxyz(np.array(c["quat_wxyz"])), np.array(c["t"])),
+                                f.cam_from_world)
+            assert dt < 0.02 and np.degrees(dr) < 1.0, (rec["image"], dt, np.degrees(dr))
+    assert sum(x["status"] == "ok" for x in doc["results"]) >= 0.9 * len(scene.test)
 
 
 def test_untrained_model_gives_failures_not_poses(tiny_scene, tmp_path):

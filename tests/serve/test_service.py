@@ -103,9 +103,10 @@ def _right_pose(svc, frame, record: dict) -> None:
     here = svc.loc.localize(svc.scene.load_color(frame), K=svc.scene.K)
     assert here.ok and np.allclose(_cam_from_world(record), here.cam_from_world, atol=1e-6)
     dt, dr = pose_error(_cam_from_world(record), frame.cam_from_world)
-    # a coarse model: 10-20 cm off on its training frames (tests/localization/test_localize.py); the precise check
-    # against ground truth is the keyframe model's (test_a_folder_serves_each_model_as_a_scene)
-    assert dt < 0.4 and np.degrees(dr) < 15, (dt, np.degrees(dr))
+    # a coarse model: at this threshold 11 cm (median) and up to 32 cm / 12.4 deg off on its 60 training frames, 27 cm
+    # on frame 21 that these tests send; the precise check against ground truth is the trained keyframe model's
+    # (test_a_folder_serves_each_model_as_a_scene)
+    assert dt < 0.3 and np.degrees(dr) < 12, (dt, np.degrees(dr))
 
 
 # --- poses ------------------------------------------------------------------------------------------
@@ -199,32 +200,27 @@ def test_a_session_tracks_and_falls_back_where_the_prior_disagrees(svc, video):
     assert svc.http.delete("/v1/scenes/small/sessions/cam-1").json()["error"] == "unknown_session"
 
 
-def test_a_folder_serves_each_model_as_a_scene(small_model, kf_model, kf_scene, tmp_path):
+def test_a_folder_serves_each_model_as_a_scene(small_model, trained_kf_model, kf_scene, tmp_path):
     folder = tmp_path / "models"
     folder.mkdir()
-    (folder / "room.pt").write_bytes(kf_model.read_bytes())
+    (folder / "room.pt").write_bytes(trained_kf_model.read_bytes())
     (folder / "tiny.pt").write_bytes(small_model.read_bytes())
     with running(folder) as (url, _):
         scenes = {s["name"]: s for s in httpx.get(f"{url}/v1/scenes").json()["scenes"]}
         assert set(scenes) == {"room", "tiny"}
-        assert scenes["room"]["keyframes"] == 20 and scenes["room"]["refine"] == "keyframes"
+        assert scenes["room"]["keyframes"] == 40 and scenes["room"]["refine"] == "keyframes"
         assert scenes["tiny"]["keyframes"] == 0 and scenes["tiny"]["refine"] == "none"
         assert (scenes["room"]["width"], scenes["room"]["height"]) == (320, 240)
         scene = load_scene(kf_scene)
-        local = Localizer(kf_model, device="cpu")
-        for f in scene.train[1::9]:  # found by keyframe retrieval: within a centimetre of the ground truth
+        # training views, and test views this model confirms (seq-03 frame 18 is unconfirmed: 2 cells agree)
+        for f in scene.train[1::9] + scene.test[:13:6]:
             r = httpx.post(f"{url}/v1/scenes/room/localize", content=f.color_path.read_bytes(),
                            headers={"Content-Type": "image/png"}, timeout=60)
             rec = r.json()["results"][0]
-            # this briefly trained network may not agree with its keyframes: then the pose is unconfirmed, as the
-            # in-process localizer says too (sceneloc/localization/trust.py)
-            assert rec["status"] == local.localize(f.color_path).status, rec["reason"]
-            if rec["status"] != "ok":
-                assert rec["reason"].startswith("unconfirmed"), rec["reason"]
-                continue
-            assert rec["refinement"] == "keyframes", rec["reason"]
+            # the trained network agrees with its keyframes, which lift the pose with depth: within 2 cm
+            assert rec["status"] == "ok" and rec["refinement"] == "keyframes", rec["reason"]
             dt, dr = pose_error(_cam_from_world(rec), f.cam_from_world)
-            assert dt < 0.01 and np.degrees(dr) < 0.5, (dt, np.degrees(dr))
+            assert dt < 0.02 and np.degrees(dr) < 1.0, (f.name, dt, np.degrees(dr))
         r = httpx.post(f"{url}/v1/scenes/small/localize", content=b"x", headers={"Content-Type": "image/png"})
         assert r.status_code == 404 and "room, tiny" in r.json()["message"]
 
@@ -355,24 +351,68 @@ def test_openapi_describes_the_api(svc):
     assert {"401", "404", "413", "415", "422", "503"} <= set(post["responses"])
 
 
-def test_metrics_count_what_happened(svc):
-    text = svc.http.get("/metrics").text
+def _metrics(svc) -> dict[str, float]:
     values = {}
-    for line in text.splitlines():
+    for line in svc.http.get("/metrics").text.splitlines():
         if not line.startswith("#"):
             key, v = line.rsplit(" ", 1)
             values[key] = float(v)
-    assert values['sceneloc_queries_total{scene="small",status="ok"}'] >= 10
-    assert values['sceneloc_rejected_total{status="415",error="unsupported_media_type"}'] >= 1
-    assert values['sceneloc_rejected_total{status="503",error="queue_full"}'] >= 1
-    assert values['sceneloc_session_queries_total{scene="small",prior="used"}'] >= 6
-    assert values['sceneloc_session_queries_total{scene="small",prior="fallback"}'] >= 1
-    assert values['sceneloc_query_seconds_count{scene="small"}'] == values['sceneloc_query_seconds_bucket{scene="small",le="+Inf"}']
-    assert values["process_resident_memory_bytes"] > 0
-    assert sum(v for k, v in values.items() if k.startswith("sceneloc_failures_total")) >= 1000  # 16x12: no pose
+    return values
 
 
-def test_still_right_after_all_of_that(svc):
+def _burst(svc, body: bytes, n: int) -> list[httpx.Response]:
+    async def burst():
+        async with httpx.AsyncClient(base_url=svc.url, headers={**AUTH, "Content-Type": "image/png"}, timeout=60,
+                                     limits=httpx.Limits(max_connections=n)) as c:
+            return await asyncio.gather(*(c.post("/v1/scenes/small/localize", content=body) for _ in range(n)))
+
+    return asyncio.run(burst())
+
+
+def test_metrics_count_what_happened(svc, video):
+    """Each counter grows by what this test itself did (the earlier tests' queries are in the counters too)."""
+    before = _metrics(svc)
+    seen = {"ok": 0, "used": 0, "fallback": 0}
+    for png, _ in video[:6]:  # a session that tracks
+        rec = _post(svc, png, session="metrics-1").json()["results"][0]
+        seen["ok"] += rec["status"] == "ok"
+        seen["used"] += rec["prior_used"]
+        seen["fallback"] += rec["fallback"]
+    far = max(svc.scene.train, key=lambda g: pose_error(g.cam_from_world, video[0][1])[1])  # the other way
+    rec = _post(svc, far.color_path.read_bytes(), session="metrics-1").json()["results"][0]
+    assert rec["fallback"] and rec["status"] == "ok"
+    seen["ok"] += 1
+    seen["fallback"] += 1
+    assert seen["used"] >= 3  # a session whose prior stood
+    assert _post(svc, video[0][0], content_type="text/plain").status_code == 415
+    tiny = _png(cv2.resize(svc.scene.load_color(svc.scene.train[7]), (16, 12), interpolation=cv2.INTER_AREA))
+    for _ in range(3):  # 16x12 pixels: no pose
+        assert _post(svc, tiny, focal=float(svc.scene.K[0, 0])).json()["results"][0]["status"] == "failed"
+    codes = [a.status_code for a in _burst(svc, svc.scene.train[7].color_path.read_bytes(), 60)]
+    assert codes.count(503) > 0
+    seen["ok"] += codes.count(200)
+    after = _metrics(svc)
+
+    def grew(key):
+        return after.get(key, 0.0) - before.get(key, 0.0)
+
+    assert grew('sceneloc_queries_total{scene="small",status="ok"}') == seen["ok"]
+    assert grew('sceneloc_rejected_total{status="415",error="unsupported_media_type"}') == 1
+    assert grew('sceneloc_rejected_total{status="503",error="queue_full"}') == codes.count(503)
+    assert grew('sceneloc_session_queries_total{scene="small",prior="used"}') == seen["used"]
+    assert grew('sceneloc_session_queries_total{scene="small",prior="fallback"}') == seen["fallback"]
+    assert sum(grew(k) for k in after if k.startswith("sceneloc_failures_total")) == 3
+    assert grew('sceneloc_query_seconds_count{scene="small"}') == seen["ok"] + 3
+    assert after['sceneloc_query_seconds_count{scene="small"}'] == after['sceneloc_query_seconds_bucket{scene="small",le="+Inf"}']
+    assert after["process_resident_memory_bytes"] > 0
+
+
+def test_still_right_after_bad_input_and_a_full_queue(svc):
+    for _, case, status, _ in _bad_cases(svc):
+        assert _post(svc, **case).status_code == status
+    codes = [a.status_code for a in _burst(svc, svc.scene.train[7].color_path.read_bytes(), 60)]
+    assert codes.count(503) > 0
+    assert svc.http.get("/healthz").json()["queue_waiting"] == 0
     for f in svc.scene.train[5:60:18]:
         r = _post(svc, f.color_path.read_bytes())
         assert r.status_code == 200
