@@ -12,6 +12,7 @@ import cv2
 import numpy as np
 import pytest
 
+import sceneloc.mapping.build  # noqa: F401  (the SIFT baseline's map stage: an import error fails, never skips)
 from sceneloc.benchmark.metrics import BUCKETS, METRIC_KEYS, accuracy, average, frame_errors, json_safe, summarize
 from sceneloc.geometry import invert_rigid, look_at, make_rigid, matrix_from_quat_wxyz
 from sceneloc.runtime import cpu_threads
@@ -177,7 +178,6 @@ def test_nearest_two_matches_opencv_brute_force():
 
 @pytest.mark.slow
 def test_sift_baseline_localizes_synthetic_frames(sift_scene, tmp_path):
-    pytest.importorskip("sceneloc.mapping.build", reason="the map stage (map_images) has not landed")
     from sceneloc.benchmark.sift import SiftBaseline, map_bytes
     from sceneloc.scenes.sevenscenes import load_scene
 
@@ -204,18 +204,10 @@ def _cli(*args: str) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "sceneloc", *args], capture_output=True, text=True)
 
 
-def _have_mapping() -> bool:
-    try:
-        import sceneloc.mapping.build as mapping  # noqa: F401
-    except ModuleNotFoundError:
-        return False
-    return True
-
-
 @pytest.mark.slow
 def test_benchmark_end_to_end(tmp_path):
     out = tmp_path / "run"
-    methods = "sceneloc,sift" if _have_mapping() else "sceneloc"
+    methods = "sceneloc,sift"
     r = _cli("benchmark", "--synthetic", "--out", str(out), "--frames", "16", "--width", "160", "--height", "120",
              "--minutes", "0.2", "--iterations", "40", "--methods", methods, "--quiet", "--parallel")
     assert r.returncode == 0, r.stderr[-3000:]
@@ -285,7 +277,6 @@ def test_bad_input_is_one_line_exit_2(tmp_path, tiny_scene, args, needle):
 @pytest.mark.slow
 def test_benchmark_with_sfm_poses(sift_scene, tmp_path):
     """--poses sfm: the baseline is built from an SfM map (no ground-truth poses), sim3-aligned for scoring."""
-    pytest.importorskip("sceneloc.mapping.build", reason="the map stage (map_images) has not landed")
     from sceneloc.benchmark.run import run_benchmark
 
     report = run_benchmark(sift_scene, tmp_path / "run", methods=("sift",), poses="sfm", sfm_mapper="global",
