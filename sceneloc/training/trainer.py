@@ -12,6 +12,7 @@ fine-tune).
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import sys
 import time
@@ -85,6 +86,15 @@ def _scene_extent(ts: TrainingSet, center: np.ndarray, view_distance: float, met
     radius = np.linalg.norm(ts.centers - center, axis=1)
     return {"camera_radius": float(radius.max()) if len(radius) else 0.0, "view_distance": float(view_distance),
             "metric": bool(metric)}
+
+
+def _metric(source: str | Path) -> bool:
+    """Whether to take the training poses as metres: a scene's, and a map's made from a scene's poses
+    (``--poses-from``); an SfM map of photos is in SfM units (training.keyframes.training_views says the same)."""
+    doc_path = Path(source) / "map.json"
+    if not doc_path.is_file():
+        return True
+    return bool((json.loads(doc_path.read_text()).get("options") or {}).get("poses_from"))
 
 
 def _held_out(ts: TrainingSet, left_out: set[str], wanted: int, view_distance: float) -> tuple[list[str], list[str]]:
@@ -172,13 +182,12 @@ def _train(scene, model_path, minutes, iterations, supervision, device, resume, 
     auto = cfg.minutes == "auto"
     view_distance = ts.typical_depth()
     held_out, stretches = _held_out(ts, left_out, cfg.validation_views, view_distance) if auto else ([], [])
-    held_out_views, thr_t, metric = [], 0.0, True
+    held_out_views, thr_t, metric = [], 0.0, _metric(scene)
     if held_out:
         found = training_views(scene, use_depth=False)
         by_name = {v.name: v for v in (found[0] if found else [])}
         held_out_views = [by_name[n] for n in held_out if n in by_name]
         held_out = [v.name for v in held_out_views]
-        metric = not found[1]
         thr_t = threshold_t(metric, np.array([v.world_from_cam for v in held_out_views]), view_distance)
     left_out |= set(held_out) | set(stretches)
     ts = without_views(ts, left_out)
