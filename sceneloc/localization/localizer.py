@@ -238,10 +238,11 @@ class Localizer:
 
         ``prior_cam_from_world`` is a motion prior (where the camera is expected: :mod:`sceneloc.localization.tracking`
         predicts it from a camera's last poses). With keyframes, the keyframes near it are matched first, gated by
-        it, and where they give a confident pose near the prior the network does not run at all; without
-        keyframes, the prior is RANSAC's one hypothesis, refined on the network's cells within the threshold of it.
-        Where the prior disagrees with the image the query runs as without one (``fallback``); ``prior_used`` says
-        the pose came from the prior. Several threads may call this at once (the service does).
+        it, and a confident pose near the prior stands where the network's cells agree with it (RANSAC and
+        retrieval are skipped, the network is not); without keyframes, the prior is RANSAC's one hypothesis,
+        refined on the network's cells within the threshold of it. Either pose passes the same verdict as any
+        other. Where the prior disagrees with the image the query runs as without one (``fallback``);
+        ``prior_used`` says the pose came from the prior. Several threads may call this at once (the service does).
         """
         t0 = time.perf_counter()
         if prior_cam_from_world is not None and not is_rigid(np.asarray(prior_cam_from_world, float)):

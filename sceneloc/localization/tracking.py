@@ -3,7 +3,8 @@
 Frames of a video or an AR session are close together, so the camera's last confident poses predict the next
 one (constant velocity: the last frame-to-frame motion applied once more). :meth:`Localizer.localize` takes that
 prediction as ``prior_cam_from_world``: with keyframes it matches the keyframes near the prediction first and
-skips the network where they agree; without, the prediction is RANSAC's one hypothesis. Where the prior disagrees
+skips RANSAC and retrieval where they agree and the network's cells confirm their pose; without, the prediction
+is RANSAC's one hypothesis. Where the prior disagrees
 with the image it falls back to full relocalization and says so (``fallback``). A :class:`Track` is one camera's
 state; ``sceneloc localize --sequence`` runs one over a folder of frames, the service one per session
 (:mod:`sceneloc.serve.sessions`).
