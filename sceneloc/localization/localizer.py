@@ -42,7 +42,7 @@ from sceneloc.localization.pnp import (
     solve_pose,
 )
 from sceneloc.localization.queries import CameraOption, DecodedImage, Query, prepare_query
-from sceneloc.localization.trust import SceneExtent, disagrees, untrusted
+from sceneloc.localization.trust import ROLL_HALF_TURN, SceneExtent, ambiguous, disagrees, untrusted
 from sceneloc.network import int8
 from sceneloc.network.keyframes import detect
 from sceneloc.network.model_file import SceneModel, load_model
@@ -298,8 +298,7 @@ class Localizer:
         xyz, uv, gem_c = predict_query(self.model, rgb, K, int8=self.precision == "int8", descriptor=use_kf or check)
         t2 = time.perf_counter()
         if tracked is not None:
-            agreement = int(np.sum(reprojection_errors(uv, xyz, K, tracked.cam_from_world) < thr))
-            why = untrusted("keyframes", agreement, 0, len(uv), keyframes_tried=True) if self.trust else ""
+            agreement, why = self._verdict(tracked.cam_from_world, uv, xyz, K, thr, "keyframes", 0, len(uv), True)
             if not why:
                 return LocalizationResult(name, "ok", "", tracked.cam_from_world, w, h, K, source, points=len(uv),
                                           threshold_px=thr, time_ms=1000 * (time.perf_counter() - t0),
@@ -315,10 +314,9 @@ class Localizer:
                                          r.num_points, r.median_reprojection_error_px, thr,
                                          time_ms_network=1000 * (t2 - t1), time_ms_ransac=1000 * (t3 - t2),
                                          prior_used=True)
-                res.network_agreement = int(np.sum(reprojection_errors(uv, xyz, K, res.cam_from_world) < thr))
                 verdict = self._check_network_pose(res, rgb, gem_c) if check else None
-                why = "" if not self.trust else verdict if verdict is not None else untrusted(
-                    "", res.network_agreement, res.inliers, res.points, keyframes_tried=check)
+                res.network_agreement, why = self._verdict(res.cam_from_world, uv, xyz, K, thr, "", res.inliers,
+                                                           res.points, check, verdict)
                 if not why:
                     res.time_ms = 1000 * (time.perf_counter() - t0)
                     return res
@@ -358,15 +356,29 @@ class Localizer:
         if res.ok and check:
             verdict = self._check_network_pose(res, rgb, gem_c)
         if res.ok:
-            res.network_agreement = int(np.sum(reprojection_errors(uv, xyz, K, res.cam_from_world) < thr))
-            why = ""
-            if self.trust:
-                why = verdict if verdict is not None else untrusted(res.refinement, res.network_agreement, res.inliers,
-                                                                    res.points, keyframes_tried=use_kf or check)
+            res.network_agreement, why = self._verdict(res.cam_from_world, uv, xyz, K, thr, res.refinement, res.inliers,
+                                                       res.points, use_kf or check, verdict)
             if why:
                 res.status, res.reason, res.cam_from_world = "failed", why, None
         res.time_ms = 1000 * (time.perf_counter() - t0)
         return res
+
+    def _verdict(self, cam_from_world: np.ndarray, uv: np.ndarray, xyz: np.ndarray, K: np.ndarray, thr: float,
+                 refinement: str, inliers: int, points: int, keyframes_tried: bool,
+                 check: str | None = None) -> tuple[int, str]:
+        """The one verdict every pose passes before it leaves the localizer: (the network's cells that agree with
+        it, why it cannot be trusted or ""). ``check``: the keyframes' verdict on a ``--refine none`` pose."""
+        agreement = int(np.sum(reprojection_errors(uv, xyz, K, cam_from_world) < thr))
+        if not self.trust:
+            return agreement, ""
+        if check:
+            return agreement, check
+        why = untrusted(refinement, agreement, inliers, points, keyframes_tried) if check is None else ""
+        if not why:
+            # the alternative a near-symmetric scene allows: the same camera rolled half a turn
+            rolled = int(np.sum(reprojection_errors(uv, xyz, K, ROLL_HALF_TURN @ cam_from_world) < thr))
+            why = ambiguous(agreement, rolled)
+        return agreement, why
 
     def _check_network_pose(self, res: LocalizationResult, rgb: np.ndarray, gem_c: np.ndarray | None) -> str | None:
         """``--refine none``: the pose stays the network's and the keyframes are the independent evidence for it.

@@ -85,6 +85,22 @@ class SceneExtent:
         return f"{x:.2f} m" if abs(x) >= 1 else f"{100 * x:.1f} cm" if abs(x) >= 0.01 else f"{1000 * x:.1f} mm"
 
 
+# The evidence for a pose against the alternative a near-symmetric scene makes image-consistent: the same camera
+# rolled half a turn about its optical axis. Over the suite's right poses (dino_ring, tum_fr1_rpy: 67 of them) the
+# rolled pose had at most 5% of the pose's agreeing cells; a pose whose rolled twin has half as many is a coin toss
+# (docs/experiments/2026-12-21_rules-beyond-rooms.md)
+MAX_ROLLED_SHARE = 0.5
+ROLL_HALF_TURN = np.diag([-1.0, -1.0, 1.0, 1.0])  # left-multiplies cam_from_world: x and y of the camera flip
+
+
+def ambiguous(agreement: int, rolled_agreement: int) -> str:
+    """Why a pose is no better supported than its half-turn-rolled twin ("" when it clearly is)."""
+    if rolled_agreement < MAX_ROLLED_SHARE * max(agreement, 1):
+        return ""
+    return (f"unconfirmed: the same camera rolled 180 deg is as well supported ({rolled_agreement} of the network's "
+            f"cells agree with it, {agreement} with this pose)")
+
+
 def untrusted(refinement: str, network_agreement: int, inliers: int, points: int, keyframes_tried: bool) -> str:
     """Why an ok pose cannot be trusted ("" when it can): ``refinement`` "keyframes" for a keyframe pose."""
     if refinement == "keyframes":

@@ -56,3 +56,25 @@ def test_the_scene_extent_takes_the_cameras_and_the_viewing_distance():
     assert old.max_center_distance == pytest.approx(20.0) and old.check_max_shift == pytest.approx(0.10)
     assert SceneExtent.from_meta({"extent": {"camera_radius": 0.6, "view_distance": 0.6, "metric": True}},
                                  0.03).max_center_distance == pytest.approx(1.8)
+
+
+def test_a_pose_no_better_supported_than_its_half_turn_twin_is_ambiguous():
+    """Cells of a near-symmetric scene: half of them support a pose, half the same camera rolled 180 degrees."""
+    from sceneloc.localization.pnp import reprojection_errors
+
+    K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
+    rng = np.random.default_rng(0)
+    uv = np.stack([rng.uniform(0, 640, 400), rng.uniform(0, 480, 400)], 1)
+    rays = np.c_[uv, np.ones(len(uv))] @ np.linalg.inv(K).T
+    xyz = rays * rng.uniform(1.5, 2.5, (len(uv), 1))  # camera at the origin: cam_from_world = identity
+    pose = np.eye(4)
+    assert np.allclose(trust.ROLL_HALF_TURN[:3, :3], make_rigid(np.diag([-1.0, -1, 1]), np.zeros(3))[:3, :3])
+    clean = int(np.sum(reprojection_errors(uv, xyz, K, pose) < 10))
+    rolled = int(np.sum(reprojection_errors(uv, xyz, K, trust.ROLL_HALF_TURN @ pose) < 10))
+    assert clean == 400 and rolled < 20 and trust.ambiguous(clean, rolled) == ""
+    twin = xyz.copy()
+    twin[::2] = xyz[::2] * [-1, -1, 1]  # every other cell predicts the point the rolled camera would see there
+    clean = int(np.sum(reprojection_errors(uv, twin, K, pose) < 10))
+    rolled = int(np.sum(reprojection_errors(uv, twin, K, trust.ROLL_HALF_TURN @ pose) < 10))
+    assert clean == 200 and rolled == 200
+    assert trust.ambiguous(clean, rolled).startswith("unconfirmed: the same camera rolled 180 deg")
