@@ -43,14 +43,20 @@ def test_bad_models_and_flags_are_one_line(tmp_path, small_model, capsys):
     assert "no such model file or folder" in _one_error_line(capsys, tmp_path / "missing.pt")
     (tmp_path / "empty").mkdir()
     assert "holds no model files" in _one_error_line(capsys, tmp_path / "empty")
+    # a file whose unpickling would run code is data, never code: skipped as no model (a warning line names it),
+    # and a folder of nothing else has no scene to serve
     folder = tmp_path / "models"
     folder.mkdir()
-    shutil.copy(small_model, folder / "room.pt")
     marker = tmp_path / "pwned"
     (folder / "evil.pt").write_bytes(pickle.dumps({"format": "sceneloc-model", "version": 1,
                                                   "meta": _CreatesMarker(marker)}))
-    line = _one_error_line(capsys, folder)
-    assert "evil.pt" in line and "not a sceneloc model" in line and not marker.exists()
+    assert cli_main(["serve", str(folder)]) == 2
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and not marker.exists()
+    warnings = [ln for ln in err.splitlines() if ln.startswith("sceneloc: warning:")]
+    errors = [ln for ln in err.splitlines() if ln.startswith("sceneloc: error:")]
+    assert len(warnings) == 1 and "evil.pt" in warnings[0] and "not a sceneloc model" in warnings[0], err
+    assert len(errors) == 1 and "holds no model files" in errors[0], err
     assert "--max-queue 0: must be positive" in _one_error_line(capsys, small_model, "--max-queue", "0")
     with socket.socket() as taken:
         taken.bind(("127.0.0.1", 0))
