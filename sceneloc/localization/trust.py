@@ -90,12 +90,15 @@ class SceneExtent:
 # rolled pose had at most 5% of the pose's agreeing cells; a pose whose rolled twin has half as many is a coin toss
 # (docs/experiments/2026-12-21_rules-beyond-rooms.md)
 MAX_ROLLED_SHARE = 0.5
+# ... and at least this many: a briefly trained network agrees with 8-15 cells of a right pose and its twin with up to
+# 5 by chance (the tracking tests' model), so below 10 the twin is noise, not an alternative
+MIN_ROLLED_AGREEMENT = 10
 ROLL_HALF_TURN = np.diag([-1.0, -1.0, 1.0, 1.0])  # left-multiplies cam_from_world: x and y of the camera flip
 
 
 def ambiguous(agreement: int, rolled_agreement: int) -> str:
     """Why a pose is no better supported than its half-turn-rolled twin ("" when it clearly is)."""
-    if rolled_agreement < MAX_ROLLED_SHARE * max(agreement, 1):
+    if rolled_agreement < max(MIN_ROLLED_AGREEMENT, MAX_ROLLED_SHARE * agreement):
         return ""
     return (f"unconfirmed: the same camera rolled 180 deg is as well supported ({rolled_agreement} of the network's "
             f"cells agree with it, {agreement} with this pose)")

@@ -98,7 +98,7 @@ def test_keyframe_model_tracks_a_sequence_from_the_keyframes_near_the_prior(trai
     results = list(localize_sequence(loc, queries))
     assert not results[0].prior_used and not results[0].fallback  # nothing to predict from yet
     tracked = [r for r in results[1:] if r.prior_used]
-    assert len(tracked) >= 0.8 * (len(results) - 1), [(r.status, r.reason, r.fallback) for r in results]
+    assert len(tracked) >= 0.8 * (len(results) - 1), [(r.status, r.reason, r.fallback, r.prior_used) for r in results]
     for q, r, T in zip(queries, results, gt):
         assert r.ok, r.reason
         dt, dr = pose_error(r.cam_from_world, T)
