@@ -4,7 +4,7 @@ A folder of models (``<scene>.pt``, as ``sceneloc train-all`` and ``sceneloc ben
 place of many scenes. Per image: rank the scenes by the global descriptor each model keeps for its keyframes
 (the best cosine similarity between the image's GeM descriptor, computed by that model's encoder, and its
 keyframes'), then localize the image in the ``top_k`` best-ranked scenes and keep the scene whose pose is
-verified (status ok) with the most inliers. None verified: "no scene". The descriptors only order the work;
+verified (status ok) with the largest share of its network cells agreeing with it. None verified: "no scene". The descriptors only order the work;
 the verified pose decides, so two rooms of one layout told apart only by their textures are still told
 apart where their keyframes' corner matches are (benchmarks/bench_selection.py measures both).
 """
@@ -66,10 +66,11 @@ def model_files(models_dir: str | Path) -> dict[str, Path]:
     return {p.stem: p for p in found}
 
 
-def _score(r: LocalizationResult) -> int:
-    """How strongly a verified pose is supported: its keyframe inliers where keyframes gave it, else its
-    network inliers."""
-    return r.keyframe_inliers if r.refinement == "keyframes" else r.inliers
+def _score(r: LocalizationResult) -> float:
+    """How strongly a verified pose is supported, measured alike in every scene: the share of the scene's network
+    cells that agree with it (filled for every ok pose, keyframe or network, by the localizer's verdict). One
+    scene's keyframe inliers against another's network inliers compared two kinds of evidence."""
+    return r.network_agreement / r.points if r.points else 0.0
 
 
 class SceneSelector:
@@ -127,14 +128,15 @@ class SceneSelector:
             return SelectionResult(LocalizationResult(name, "failed", str(e), bad_input=True), None,
                                    time_ms_total=1000 * (time.perf_counter() - t0))
         t_rank = time.perf_counter()
-        best: tuple[int, str, LocalizationResult] | None = None
+        best: tuple[float, str, LocalizationResult] | None = None
         tried, reasons = [], []
         for scene, sim in order[:self.top_k]:
             loc = self.localizers[scene]
             r = loc.localize(shared["rgb"], K=shared["K"], name=name) if shared else \
                 loc.localize(image, name=name, query=query)
             tried.append({"scene": scene, "similarity": None if sim is None else round(sim, 4), "status": r.status,
-                          "inliers": _score(r) if r.ok else 0})
+                          "inliers": (r.keyframe_inliers if r.refinement == "keyframes" else r.inliers) if r.ok else 0,
+                          "agreement": round(_score(r), 4) if r.ok else 0.0})
             if r.ok and (best is None or _score(r) > best[0]):
                 best = (_score(r), scene, r)
             elif not r.ok:

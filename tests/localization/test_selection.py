@@ -85,3 +85,16 @@ def test_cli_reports_the_scene(rooms, tmp_path):
     r = subprocess.run([sys.executable, "-m", "sceneloc", "localize", str(rooms / "models"), *frames, "--out", str(txt),
                         "--device", "cpu"], capture_output=True, text=True)
     assert r.returncode == 0 and all(line.split()[-1] == "beta" for line in txt.read_text().splitlines())
+
+
+def test_scenes_are_ranked_by_the_same_evidence():
+    """A keyframe pose with many corner inliers but few agreeing network cells loses to a network pose that more
+    of its scene's cells agree with: both are weighed by the share of network cells that agree."""
+    from sceneloc.localization.localizer import LocalizationResult
+    from sceneloc.localization.selection import _score
+
+    kf = LocalizationResult("q", "ok", refinement="keyframes", keyframe_inliers=900, inliers=40, points=1200,
+                            network_agreement=60)
+    net = LocalizationResult("q", "ok", inliers=400, points=1200, network_agreement=400)
+    assert _score(net) > _score(kf)
+    assert _score(LocalizationResult("q", "failed")) == 0.0
