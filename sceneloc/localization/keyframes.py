@@ -31,9 +31,15 @@ RETRIEVAL_MIN_SHARE = 0.25
 PRIOR_CONFIDENT_SHARE = 0.5
 
 
-def confident(r: PnPResult) -> bool:
-    """A keyframe pose near the prior that at least ``PRIOR_CONFIDENT_SHARE`` of its matches agree with."""
-    return r.ok and r.mode == "prior" and r.num_inliers >= PRIOR_CONFIDENT_SHARE * r.num_points
+# A motion prior's keyframe pose: the verdict's network cells back it (Localizer._verdict), so the share a retrieved
+# pose needs is enough. On tum_fr1_rpy right poses near a perfect prior had 25-54% of their gated matches (median
+# 36%), and 0.5 let the prior stand on 9 of 53 frames (docs/experiments/2026-12-21_rules-beyond-rooms.md)
+TRACKING_CONFIDENT_SHARE = RETRIEVAL_MIN_SHARE
+
+
+def confident(r: PnPResult, share: float = PRIOR_CONFIDENT_SHARE) -> bool:
+    """A keyframe pose near the prior that at least ``share`` of its matches agree with."""
+    return r.ok and r.mode == "prior" and r.num_inliers >= share * r.num_points
 
 
 def _matches(kf: Keyframes, ids, uv_n2: np.ndarray, des: np.ndarray, K: np.ndarray | None = None,

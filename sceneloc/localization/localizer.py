@@ -29,7 +29,7 @@ from sceneloc.geometry import (
     quat_wxyz_from_matrix,
 )
 from sceneloc.localization import pnp
-from sceneloc.localization.keyframes import confident, refine_pose
+from sceneloc.localization.keyframes import TRACKING_CONFIDENT_SHARE, confident, refine_pose
 from sceneloc.localization.lens import LENS_MODES, map_cameras
 from sceneloc.localization.pnp import (
     ROBUST_SCALE,
@@ -289,7 +289,8 @@ class Localizer:
             # no descriptor: where the keyframes near the prior fail, full relocalization does the retrieval
             kr = refine_pose(self.model.keyframes, gray, K, prior, None, corners=corners)
             t_tracking = 1000 * (time.perf_counter() - t)
-            if confident(kr) and not self._too_far(kr.cam_from_world) and self._near_prior(kr.cam_from_world, prior):
+            if (confident(kr, TRACKING_CONFIDENT_SHARE) and not self._too_far(kr.cam_from_world)
+                    and self._near_prior(kr.cam_from_world, prior)):
                 tracked = kr
         t1 = time.perf_counter()
         check = not use_kf and self.trust and self.model.keyframes is not None
