@@ -16,10 +16,10 @@ from pathlib import Path
 
 import numpy as np
 
-from sceneloc.errors import InputError, warn
+from sceneloc.errors import InputError
 from sceneloc.localization.localizer import LocalizationResult, Localizer
 from sceneloc.localization.queries import Query, prepare_query
-from sceneloc.network.model_file import complete_model_files
+from sceneloc.network.model_file import folder_model_files
 from sceneloc.network.predict import predict_query
 from sceneloc.runtime import one_blas_thread
 
@@ -52,18 +52,12 @@ class SelectionResult:
 
 def model_files(models_dir: str | Path) -> dict[str, Path]:
     """``{scene name: model file}`` of the complete model files in a folder, checked by content
-    (:func:`~sceneloc.network.model_file.complete_model_files`); a warning line for each other ``*.pt*`` file
+    (:func:`~sceneloc.network.model_file.folder_model_files`); a warning line for each other ``*.pt*`` file
     (a checkpoint, a truncated file, a validation copy), InputError where no model remains."""
     models_dir = Path(models_dir)
     if not models_dir.is_dir():
         raise InputError(f"{models_dir}: no such folder of models")
-    found, skipped = complete_model_files(models_dir)
-    for line in skipped:
-        warn(line)
-    if not found:
-        more = f" ({len(skipped)} other *.pt* files skipped, see above)" if skipped else ""
-        raise InputError(f"{models_dir}: no model files (complete *.pt files) in the folder{more}")
-    return {p.stem: p for p in found}
+    return {p.stem: p for p in folder_model_files(models_dir)}
 
 
 def _score(r: LocalizationResult) -> float:

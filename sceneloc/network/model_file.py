@@ -12,7 +12,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from sceneloc.errors import InputError
+from sceneloc.errors import InputError, warn
 from sceneloc.files import load_payload, plain, write_payload
 from sceneloc.network import int8
 from sceneloc.network.encoders import pretrained_encoder
@@ -175,3 +175,16 @@ def complete_model_files(folder: str | Path) -> tuple[list[Path], list[str]]:
         else:
             models.append(f)
     return models, skipped
+
+
+def folder_model_files(folder: str | Path) -> list[Path]:
+    """:func:`complete_model_files` of a folder as scene selection and the service take them: a warning line for
+    each skipped file, InputError where no model remains."""
+    found, skipped = complete_model_files(folder)
+    for line in skipped:
+        warn(line)
+    if not found:
+        more = f" ({len(skipped)} other *.pt* files skipped, see above)" if skipped else ""
+        raise InputError(f"{folder}: folder holds no model files (complete *.pt files){more}")
+    return found
+

@@ -5,9 +5,9 @@ import re
 from dataclasses import dataclass
 from pathlib import Path
 
-from sceneloc.errors import InputError, warn
+from sceneloc.errors import InputError
 from sceneloc.localization.localizer import Localizer
-from sceneloc.network.model_file import complete_model_files
+from sceneloc.network.model_file import folder_model_files
 
 SCENE_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")  # a URL path segment as it is, no escaping
 
@@ -38,16 +38,11 @@ class Scene:
 
 def model_files(model_or_dir: str | Path) -> list[Path]:
     """The model file given, or every complete model file in the folder given (sorted; checked by content, a
-    warning line for each other ``*.pt*`` file: :func:`~sceneloc.network.model_file.complete_model_files`);
+    warning line for each other ``*.pt*`` file: :func:`~sceneloc.network.model_file.folder_model_files`);
     InputError where there is none or a name is not a usable scene name."""
     p = Path(model_or_dir)
     if p.is_dir():
-        files, skipped = complete_model_files(p)
-        for line in skipped:
-            warn(line)
-        if not files:
-            more = f" ({len(skipped)} other *.pt* files skipped, see above)" if skipped else ""
-            raise InputError(f"{p}: folder holds no model files (complete *.pt files){more}")
+        files = folder_model_files(p)
     elif p.is_file():
         files = [p]
     else:
