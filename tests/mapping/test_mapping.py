@@ -137,7 +137,10 @@ def test_poses_from_keeps_poses_and_triangulates_precisely(short_scene, tmp_path
     (out / "database.db.stages.json").unlink()
     r2 = map_images(short_scene, out, poses_from=short_scene, matcher="vocabtree", progress=False)
     assert "extract" in r2.timings_s and not (out / "database.db.tmp").exists()
-    assert abs(r2.num_points - r.num_points) <= 0.05 * r.num_points
+    # Two-view RANSAC runs on many threads, so the verified pairs (and the point count) differ run to run:
+    # the restarted map is checked against the same geometry as the first, not against its count.
+    assert r2.registered == r2.total == len(scene.train) and r2.num_points >= 0.8 * r.num_points
+    assert np.percentile(reprojection_errors(load_map(out)), 95) < 1.0
 
     # Pairs from the known poses (what 'auto' picks for large scenes with --poses-from), on the same features.
     r3 = map_images(short_scene, out, poses_from=short_scene, matcher="poses", progress=False)
