@@ -27,6 +27,9 @@ def run(args) -> int:
     r = train(args.scene, args.model, device=args.device, resume=args.resume, **options)
     print(f"wrote {r.model_path} ({r.bytes / 1e6:.1f} MB): {r.iterations} iterations in {r.seconds:.0f} s, "
           f"supervision {r.supervision}, {r.inlier_fraction:.0%} of cells within 10 px at the end")
+    if r.views and r.views["loaded"] < r.views["in_source"]:
+        print(f"trained on {r.views['loaded']} of the scene's {r.views['in_source']} training views, evenly spread "
+              f"(memory budget {r.views['memory_budget_gb']:g} GB, --memory-gb)")
     if r.stop:
         print(f"stopped: {r.stop}")
     if r.excluded:

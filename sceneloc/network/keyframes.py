@@ -13,9 +13,11 @@ import cv2
 import numpy as np
 import torch
 
-# 75 keyframes of 1000 corners (3.3 MB): twice as many were as precise for twice the bytes, fewer corners less
-# precise (docs/experiments/2026-12-18_guided-matching-75-keyframes.md)
-MAX_KEYFRAMES = 75
+# Keyframes are as many as cover the training poses (training.coverage: 74 on the default room, whose 75 evenly
+# spaced ones of 1000 corners took 3.3 MB; twice as many were as precise for twice the bytes, fewer corners less
+# precise: docs/experiments/2026-12-18_guided-matching-75-keyframes.md), at most this many (about 44 MB): a
+# building of many rooms needs hundreds (docs/experiments/2026-12-21_scenes-of-real-size.md)
+MAX_KEYFRAMES = 1000
 ORB_FEATURES = 1000  # per keyframe and per query
 ORB_FAST_THRESHOLD = 10  # OpenCV's default (20) finds too few corners on smooth walls
 # one scale: keyframes are picked near the query, so scales match, and the finest corners pin poses best
@@ -57,9 +59,14 @@ class Keyframes:
     orb_levels: int = ORB_LEVELS  # the scales ORB looked at, in keyframes and so in queries
     corner_kind: str = "orb"  # "orb" or "sift": queries detect the same (files before it: ORB)
     corners_per_view: int = ORB_FEATURES  # the detector's corner count, in keyframes and so in queries
+    cover_share: float = 0.0  # training's coverage radius (share of the view distance); not in the model file
 
     def __len__(self) -> int:
         return len(self.names)
+
+    def nbytes(self) -> int:
+        """What the keyframes add to a model file's tensors."""
+        return int(sum(a.nbytes for a in (self.world_from_cam, self.offsets, self.descriptors, self.xyz, self.gem)))
 
     def features(self, i: int) -> tuple[np.ndarray, np.ndarray]:
         a, b = self.offsets[i], self.offsets[i + 1]

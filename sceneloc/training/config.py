@@ -79,9 +79,12 @@ class TrainConfig:
                                        "(default: 2 on CUDA or a CPU with native bf16, else 1)", int)
     # without fast bf16 a full buffer costs ~100 s on one CPU thread, more than a short warm-up's budget
     buffer_max_share: float = option(0.5, "at most this share of a head phase's time goes to building its buffer")
-    keyframes: int = option(MAX_KEYFRAMES, "training views kept as keyframes for precise queries (ORB corners, "
-                            "SIFT in photo collections, lifted with the depth maps or triangulated from the training "
-                            "poses); 0: none")
+    keyframes: int = option(MAX_KEYFRAMES, "at most this many training views kept as keyframes for precise queries "
+                            "(as many as cover the training poses; about 44 kB each: ORB corners, SIFT in photo "
+                            "collections, lifted with the depth maps or triangulated from the training poses); 0: none")
+    memory_gb: float | None = option(None, "training's memory budget in GB: a scene with more views than fit trains "
+                                     "on an evenly spread subset, and one where not even a few fit stops before "
+                                     "loading (default: 15%% of the machine's memory)", float)
     tilt_deg: float = option(0.0, "perspective augmentation in degrees (end to end and the buffer's augmented "
                              "passes)")
     checkpoint_minutes: float = option(2.0, "minutes between checkpoints (MODEL.ckpt, for --resume)")

@@ -43,6 +43,7 @@ from sceneloc.network.model import to_network_input
 from sceneloc.network.predict import resize_for_network
 from sceneloc.scenes.detect import is_scene_folder, load_scene
 from sceneloc.scenes.sevenscenes import read_color
+from sceneloc.training.coverage import covering_keyframes, evenly_spaced
 
 # the nearest other keyframes, whose corners a keyframe's corners are matched with to triangulate them: 5 gave
 # nearly all the points and precision of 8 (docs/method.md, "Figures behind the code")
@@ -97,8 +98,9 @@ def training_views(root: str | Path, use_depth: bool) -> tuple[list[View], bool]
 def build_keyframes(root, encoder: torch.nn.Module, net_K: np.ndarray, max_keyframes: int = MAX_KEYFRAMES,
                     progress: bool = True, use_depth: bool = True, exclude: set[str] = frozenset(),
                     corner_kind: str | None = None, corners_per_view: int | None = None,
-                    use_map_points: bool = True) -> Keyframes | None:
-    """Keyframes from up to ``max_keyframes`` evenly spaced training views of ``root``, or None where there are
+                    use_map_points: bool = True, view_distance: float | None = None) -> Keyframes | None:
+    """Keyframes from the training views of ``root`` that cover the others' poses (:mod:`sceneloc.training.coverage`
+    at the scene's ``view_distance``; None: evenly spaced ones), at most ``max_keyframes``; None where there are
     no views (or fewer than two to triangulate from, or no corner with a point).
 
     ``encoder`` (BatchNorm folded, eval mode) gives the global descriptors at the network's scale ``net_K``,
@@ -119,9 +121,15 @@ def build_keyframes(root, encoder: torch.nn.Module, net_K: np.ndarray, max_keyfr
     depth = views[0].load_depth is not None
     if not depth and len(views) < 2:
         return None
-    # every n-th view, not farthest-point sampling over the poses: queries come from where the camera went, and
-    # farthest-point picks the odd outlying views (a worse median; docs/method.md, "Figures behind the code")
-    idx = np.unique(np.linspace(0, len(views) - 1, min(max_keyframes, len(views))).round().astype(int))
+    # the views that cover the others in their order, not farthest-point sampling over the poses: queries come
+    # from where the camera went, and farthest-point picks the odd outlying views (a worse median; docs/method.md,
+    # "Figures behind the code"). A fixed count (75 evenly spaced views) covered a room but not a building of them
+    # (docs/experiments/2026-12-21_scenes-of-real-size.md)
+    share = 0.0
+    if view_distance is None or not view_distance > 0:
+        idx = evenly_spaced(len(views), max_keyframes)
+    else:
+        idx, share = covering_keyframes(np.array([v.world_from_cam for v in views]), view_distance, max_keyframes)
     device = next(encoder.parameters()).device
     levels = ORB_LEVELS_PHOTOS if photos else ORB_LEVELS
     corner_kind = corner_kind or ("sift" if photos else "orb")
@@ -147,7 +155,7 @@ def build_keyframes(root, encoder: torch.nn.Module, net_K: np.ndarray, max_keyfr
     return Keyframes([v.name for v in picked], np.array([v.world_from_cam for v in picked]), offsets,
                      np.concatenate([d for d, _ in corners]).reshape(-1, DESCRIPTOR_BYTES[corner_kind]),
                      np.concatenate([p for _, p in corners]).reshape(-1, 3).astype(np.float32),
-                     np.array(gems, np.float32), how, levels, corner_kind, corners_per_view)
+                     np.array(gems, np.float32), how, levels, corner_kind, corners_per_view, share)
 
 
 def points_without_depth(views: list[View], corners: list[tuple[np.ndarray, np.ndarray, int]], corner_kind: str,

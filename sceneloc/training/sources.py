@@ -2,6 +2,7 @@
 ``sceneloc map`` folder (registered images, their poses, and SfM points with tracks)."""
 from __future__ import annotations
 
+import sys
 import tempfile
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -17,12 +18,26 @@ from sceneloc.mapping.build import known_pose_options, map_images
 from sceneloc.mapping.map_folder import load_map, map_lenses
 from sceneloc.scenes.detect import is_scene_folder, load_scene
 from sceneloc.scenes.sevenscenes import read_color
+from sceneloc.training.coverage import evenly_spaced
+from sceneloc.training.memory import views_that_fit
 from sceneloc.training.trainset import SPARSE_CELL, TrainingSet, gray, resize, training_size
 
 
+def _subset(source: Path, n: int, size: tuple[int, int], supervision: str, passes: int, memory_gb: float | None,
+            progress: bool) -> np.ndarray:
+    """Indices of the views to load: all of them, or an evenly spread subset where they would not fit the
+    memory budget (:mod:`sceneloc.training.memory`; raises before loading where not even a few fit)."""
+    keep = views_that_fit(source, n, size[0], size[1], supervision, passes, memory_gb)
+    if keep < n and progress:
+        tqdm.write(f"train: {keep} of {n} training views, evenly spread, fit the memory budget "
+                   "(--memory-gb); keyframes still cover all of them", file=sys.stderr)
+    return evenly_spaced(n, keep)
+
+
 def from_map_folder(root: Path, supervision: str = "auto", scale: float | None = 1.0, target_width: int = 320,
-                    progress: bool = True) -> TrainingSet:
-    """Registered images of a map, resized to one size; SfM points rasterised per view, tracks kept."""
+                    progress: bool = True, passes: int = 2, memory_gb: float | None = None) -> TrainingSet:
+    """Registered images of a map, resized to one size; SfM points rasterised per view, tracks kept (as many
+    views as fit the memory budget, evenly spread)."""
     m = load_map(root)
     regs = [i for i, im in enumerate(m.images) if im.registered]
     if len(regs) < 2:
@@ -34,6 +49,8 @@ def from_map_folder(root: Path, supervision: str = "auto", scale: float | None =
                          "(or train on the 7-Scenes scene itself)")
     first = m.images[regs[0]]
     W, H = training_size(first.width, first.height, scale, target_width)
+    in_source = len(regs)
+    regs = [regs[i] for i in _subset(root, len(regs), (W, H), supervision, passes, memory_gb, progress)]
 
     def load(i):
         im = m.images[i]
@@ -81,11 +98,12 @@ def from_map_folder(root: Path, supervision: str = "auto", scale: float | None =
     return TrainingSet(images=[g for g, _ in loaded], Ks=Ks,
                        cam_from_world=np.stack([m.images[i].cam_from_world for i in regs]),
                        names=[m.images[i].name for i in regs], supervision=supervision,
-                       sparse_xyz=sparse_xyz, sparse_id=sparse_id, tracks=tracks, cameras=map_lenses(m))
+                       sparse_xyz=sparse_xyz, sparse_id=sparse_id, tracks=tracks, cameras=map_lenses(m),
+                       views_in_source=in_source)
 
 
 def from_scene(root: Path, supervision: str = "auto", scale: float | None = 1.0, target_width: int = 320,
-               progress: bool = True) -> TrainingSet:
+               progress: bool = True, passes: int = 2, memory_gb: float | None = None) -> TrainingSet:
     """Training split of a scene (any layout: scenes.detect); the lens its frames were undistorted through goes
     into ``cameras``."""
     scene = load_scene(root)
@@ -99,11 +117,13 @@ def from_scene(root: Path, supervision: str = "auto", scale: float | None = 1.0,
         missing = sum(f.depth_path is None for f in frames)
         raise InputError(f"{root}: --supervision depth, but {missing} of {len(frames)} training frames have no depth")
     if supervision == "sfm":
-        ts = triangulated(root, scene.width, scene.height, scale, target_width, progress)
+        ts = triangulated(root, scene.width, scene.height, scale, target_width, progress, passes, memory_gb)
         ts.cameras = scene.lenses()  # the map saw the undistorted frames: queries from the raw lens are undistorted
         return ts
 
     size = training_size(scene.width, scene.height, scale, target_width)
+    in_source = len(frames)
+    frames = [frames[i] for i in _subset(root, len(frames), size, supervision, passes, memory_gb, progress)]
 
     def load(f):
         rgb = scene.load_color(f)
@@ -124,11 +144,12 @@ def from_scene(root: Path, supervision: str = "auto", scale: float | None = 1.0,
                        cam_from_world=np.stack([f.cam_from_world for f in frames]), names=[f.name for f in frames],
                        supervision=supervision,
                        depth_mm=np.stack([d for _, d in loaded]) if supervision == "depth" else None,
-                       cameras=scene.lenses())  # a lens the scene undistorts (TUM): queries from it are undistorted
+                       cameras=scene.lenses(),  # a lens the scene undistorts (TUM): queries from it are undistorted
+                       views_in_source=in_source)
 
 
 def triangulated(root: Path, width: int, height: int, scale: float | None = 1.0, target_width: int = 320,
-                 progress: bool = True) -> TrainingSet:
+                 progress: bool = True, passes: int = 2, memory_gb: float | None = None) -> TrainingSet:
     """The training split of a scene with SIFT points triangulated from its known poses (pycolmap, as ``sceneloc
     map SCENE MAP --poses-from SCENE`` with the SIFT baseline's options does) as targets, and their tracks for the
     multi-view loss: 3D supervision for a scene without depth maps. The map is built in a temporary folder; its
@@ -137,21 +158,25 @@ def triangulated(root: Path, width: int, height: int, scale: float | None = 1.0,
     with tempfile.TemporaryDirectory(prefix="sceneloc-triangulation-") as tmp:
         map_dir = Path(tmp) / "map"
         map_images(root, map_dir, poses_from=root, progress=progress, **known_pose_options(width, height))
-        ts = from_map_folder(map_dir, supervision="sfm", scale=scale, target_width=target_width, progress=progress)
+        ts = from_map_folder(map_dir, supervision="sfm", scale=scale, target_width=target_width, progress=progress,
+                             passes=passes, memory_gb=memory_gb)
     ts.cameras = []  # the scene's own pinhole camera: nothing for queries to undistort
     ts.triangulation_s = round(time.perf_counter() - t0, 1)
     return ts
 
 
 def load_training_set(source: str | Path, supervision: str = "auto", scale: float | None = 1.0,
-                      target_width: int = 320, progress: bool = True) -> TrainingSet:
-    """Training views of a scene or map folder, at ``scale`` (None: about ``target_width`` pixels wide)."""
+                      target_width: int = 320, progress: bool = True, passes: int = 2,
+                      memory_gb: float | None = None) -> TrainingSet:
+    """Training views of a scene or map folder, at ``scale`` (None: about ``target_width`` pixels wide): as many
+    as fit ``memory_gb`` (None: a share of the machine's memory) with ``passes`` buffer copies each."""
     source = Path(source)
     if not source.is_dir():
         raise InputError(f"{source}: no such folder")
     if (source / "map.json").exists():
         return from_map_folder(source, supervision=supervision, scale=scale, target_width=target_width,
-                               progress=progress)
+                               progress=progress, passes=passes, memory_gb=memory_gb)
     if is_scene_folder(source):
-        return from_scene(source, supervision=supervision, scale=scale, target_width=target_width, progress=progress)
+        return from_scene(source, supervision=supervision, scale=scale, target_width=target_width, progress=progress,
+                          passes=passes, memory_gb=memory_gb)
     raise InputError(f"{source}: neither a 7-Scenes-format scene nor a `sceneloc map` folder (no map.json)")

@@ -47,6 +47,7 @@ from sceneloc.training.batches import make_batch
 from sceneloc.training.buffer import build_buffer, head_flat
 from sceneloc.training.config import TrainConfig, fill_speed_defaults
 from sceneloc.training.keyframes import build_keyframes, training_views
+from sceneloc.training.memory import budget_bytes
 from sceneloc.training.objective import PhaseContext, make_cells, phase_context, scene_loss
 from sceneloc.training.sources import load_training_set
 from sceneloc.training.trainset import TrainingSet
@@ -69,6 +70,8 @@ class TrainResult:
     stop: str = ""  # --minutes auto: why training stopped
     excluded: list[dict] = dataclasses.field(default_factory=list)  # views left out: their poses disagree
     held_out: list[str] = dataclasses.field(default_factory=list)  # --minutes auto: views held out to validate
+    # training views in the scene, loaded (fewer where they did not fit the memory budget), the budget in GB
+    views: dict = dataclasses.field(default_factory=dict)
 
 
 def _scene_normalisation(ts: TrainingSet) -> tuple[np.ndarray, float]:
@@ -170,12 +173,18 @@ def _train(scene, model_path, minutes, iterations, supervision, device, resume, 
         arch.update(encoder_arch(enc_meta))  # the network is built around the file's encoder
     # on a CPU, about 320 px wide (half of 640x480) buys four times the views per minute; the pretrained
     # encoder learned its features at that scale (320x240, f = 262.5 px), so it keeps 320 on CUDA too
+    t_load = time.monotonic()
     ts = load_training_set(scene, supervision=cfg.supervision, scale=cfg.scale,
                            target_width=320 if dev.type == "cpu" or cfg.encoder in FROM_PRETRAINED else 640,
-                           progress=progress)
+                           progress=progress, passes=cfg.buffer_passes, memory_gb=cfg.memory_gb)
+    timings = {"load": round(time.monotonic() - t_load, 1)}
+    views = {"in_source": ts.views_in_source or len(ts.images), "loaded": len(ts.images),
+             "memory_budget_gb": round(budget_bytes(cfg.memory_gb) / 2**30, 2)}
     view_check = None
     if cfg.check_views:
+        t_check = time.monotonic()
         view_check = check_views(ts, progress)
+        timings["view_check"] = round(time.monotonic() - t_check, 1)
         for e in view_check.excluded:
             _say(progress, f"train: leaving out {e['name']}: {e['reason']}")
     left_out = {e["name"] for e in view_check.excluded} if view_check else set()
@@ -232,7 +241,7 @@ def _train(scene, model_path, minutes, iterations, supervision, device, resume, 
         nonlocal keyframes, keyframe_s, encoder_final
         if "int8" not in state:  # checkpointed: a resumed run keeps it
             state["int8"] = _int8_record(net.encoder, ts)
-        keyframes, keyframe_s = _build_keyframes(scene, net, ts, cfg, progress, exclude=left_out)
+        keyframes, keyframe_s = _build_keyframes(scene, net, ts, cfg, progress, left_out, view_distance)
         encoder_final = True
 
     while True:
@@ -257,7 +266,7 @@ def _train(scene, model_path, minutes, iterations, supervision, device, resume, 
             break
         state["cycle_minutes"].append(minutes_c)
         if not encoder_final:  # no head phase ran last (head_fraction 0)
-            keyframes, keyframe_s = _build_keyframes(scene, net, ts, cfg, progress, exclude=left_out)
+            keyframes, keyframe_s = _build_keyframes(scene, net, ts, cfg, progress, left_out, view_distance)
         done = sum(state["cycle_minutes"])
         if not held_out:
             stop = f"one cycle of {done:g} minutes: too few training views to hold some out"
@@ -281,16 +290,19 @@ def _train(scene, model_path, minutes, iterations, supervision, device, resume, 
     meta = _meta(cfg, arch, scene, ts, center, scale, warmup, state, recent, dev, W, H, view_check, held_out, history,
                  stop, extent, stretches)
     if not encoder_final:  # no head phase ran last (head_fraction 0)
-        keyframes, keyframe_s = _build_keyframes(scene, net, ts, cfg, progress, exclude=left_out)
+        keyframes, keyframe_s = _build_keyframes(scene, net, ts, cfg, progress, left_out, view_distance)
     if keyframes is not None:
         meta["keyframes"] = {"count": len(keyframes), "points": int(keyframes.offsets[-1]),
-                             "seconds": keyframe_s, "lift": keyframes.lift, "corner_kind": keyframes.corner_kind}
+                             "seconds": keyframe_s, "lift": keyframes.lift, "corner_kind": keyframes.corner_kind,
+                             "cover_share": keyframes.cover_share, "bytes": keyframes.nbytes()}
+    timings.update(train=round(state["elapsed"], 1), keyframes=keyframe_s)
+    meta["training"].update(views=views, timings_s=timings)
     nbytes = save_model(model_path, net.eval(), meta, keyframes=keyframes)
     ckpt.unlink(missing_ok=True)
     return TrainResult(model_path=model_path, iterations=state["step"], seconds=state["elapsed"],
                        final_loss=float(np.mean(recent["loss"])), inlier_fraction=float(np.mean(recent["inl"])),
                        bytes=nbytes, supervision=ts.supervision, phase_steps=list(state["phase_steps"]), stop=stop,
-                       excluded=view_check.excluded if view_check else [], held_out=held_out)
+                       excluded=view_check.excluded if view_check else [], held_out=held_out, views=views)
 
 
 def _meta(cfg: TrainConfig, arch: dict, scene, ts: TrainingSet, center, scale: float, warmup: float, state: dict,
@@ -423,16 +435,17 @@ def run_phase(kind: str, phase: int, net: SceneCoordNet, ctx: PhaseContext, stat
         prm.requires_grad_(True)
 
 
-def _build_keyframes(scene, net: SceneCoordNet, ts: TrainingSet, cfg: TrainConfig,
-                     progress: bool, exclude: set[str] = frozenset()) -> tuple[Keyframes | None, float]:
-    """(keyframes or None where there are none, seconds), from the final encoder.
+def _build_keyframes(scene, net: SceneCoordNet, ts: TrainingSet, cfg: TrainConfig, progress: bool,
+                     exclude: set[str], view_distance: float) -> tuple[Keyframes | None, float]:
+    """(keyframes or None where there are none, seconds), from the final encoder: as many as cover the poses of
+    all the scene's training views (those not loaded for training too), at most ``cfg.keyframes``.
 
     Keyframes lift corners with the depth maps only where training may use them (``--supervision none`` or
     ``sfm`` on a scene with depth maps means: do as if there were none); elsewhere they triangulate them."""
     t0 = time.monotonic()
     keyframes = None if not cfg.keyframes else build_keyframes(
         scene, fuse_conv_bn(net.encoder).eval(), ts.reference_K(), cfg.keyframes, progress,
-        use_depth=ts.supervision == "depth", exclude=exclude)
+        use_depth=ts.supervision == "depth", exclude=exclude, view_distance=view_distance)
     return keyframes, round(time.monotonic() - t0, 1)
 
 

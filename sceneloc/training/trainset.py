@@ -31,6 +31,7 @@ class TrainingSet:
     # a map folder's lenses (mapping.map_folder.map_lenses): recorded in the model file, so that queries from
     # those cameras are undistorted as these views were
     cameras: list[dict] = field(default_factory=list)
+    views_in_source: int = 0  # training views the scene or map has; more than ``images`` where they did not fit
     triangulation_s: float = 0.0  # a scene without depth: seconds spent triangulating its SIFT points (sources.py)
 
     @property

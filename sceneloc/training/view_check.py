@@ -179,4 +179,5 @@ def without_views(ts: TrainingSet, names: set[str]) -> TrainingSet:
                        depth_mm=None if ts.depth_mm is None else ts.depth_mm[sel],
                        sparse_xyz=None if ts.sparse_xyz is None else ts.sparse_xyz[sel],
                        sparse_id=None if ts.sparse_id is None else ts.sparse_id[sel],
-                       tracks=tracks, cameras=ts.cameras, triangulation_s=ts.triangulation_s)
+                       tracks=tracks, cameras=ts.cameras, triangulation_s=ts.triangulation_s,
+                       views_in_source=ts.views_in_source)

@@ -226,7 +226,9 @@ def test_trained_model_keeps_keyframes_and_localizes_with_them(tmp_path, kf_scen
     model = tmp_path / "room.pt"
     sceneloc.train(kf_scene, model, minutes=None, iterations=40, progress=False, keyframes=30)
     meta = read_model_payload(model)["meta"]
-    assert meta["keyframes"]["count"] == 30 and meta["keyframes"]["points"] > 30 * 50
+    # as many as cover the training poses, at most the 30 asked for
+    n = meta["keyframes"]["count"]
+    assert 0 < n <= 30 and meta["keyframes"]["points"] > n * 50
     loc = sceneloc.Localizer(model, device="cpu", trust=False)  # the keyframes' own poses, before the trust rules
     assert loc.refine == "keyframes"
     trusted = sceneloc.Localizer(model, device="cpu")
@@ -331,6 +333,6 @@ def test_training_without_depth_supervision_triangulates(kf_scene, tmp_path):
     model = tmp_path / "poses_only.pt"
     sceneloc.train(kf_scene, model, minutes=None, iterations=6, supervision="none", keyframes=10, progress=False)
     payload = read_model_payload(model)
-    assert payload["meta"]["keyframes"]["lift"] == "triangulation" and payload["meta"]["keyframes"]["count"] == 10
+    assert payload["meta"]["keyframes"]["lift"] == "triangulation" and 2 <= payload["meta"]["keyframes"]["count"] <= 10
     assert load_model(model).keyframes.lift == "triangulation"
     assert sceneloc.Localizer(model, device="cpu").refine == "keyframes"
