@@ -412,7 +412,8 @@ def is_rendered(folder: str | Path, **params) -> bool:
 def synth_scene(out: str | Path, frames: int = 300, train_seqs: int = 2, test_seqs: int = 1, width: int = 640,
                 height: int = 480, seed: int = 0, nuisance: bool = False, focal: float | None = None,
                 overwrite: bool = False, progress: bool = True, room_size: tuple[float, float, float] | None = None,
-                workers: int | None = None, texture_seed: int | None = None, layout: str = "7scenes") -> Path:
+                workers: int | None = None, texture_seed: int | None = None, layout: str = "7scenes",
+                trajectory_seeds: list[int] | None = None, test_frames: int | None = None) -> Path:
     """Render a synthetic scene into ``out`` in the 7-Scenes layout (plus intrinsics files).
 
     The scene is written to a temporary folder beside ``out`` and renamed at the end, so an interrupted
@@ -420,7 +421,9 @@ def synth_scene(out: str | Path, frames: int = 300, train_seqs: int = 2, test_se
     scenes of 200 frames or more, else 1); the result is the same either way. ``texture_seed`` re-textures
     the layout of ``seed`` (:func:`make_room`). ``layout`` writes the scene as 7-Scenes (the default),
     ``cambridge`` (no depth; :func:`sceneloc.scenes.cambridge.write_cambridge`) or ``12scenes``
-    (:func:`sceneloc.scenes.twelvescenes.write_twelve`). Returns the scene folder.
+    (:func:`sceneloc.scenes.twelvescenes.write_twelve`). ``trajectory_seeds`` names each sequence's trajectory
+    (default: sequence s has trajectory s), so that scenes with more training laps can keep the same test lap;
+    ``test_frames`` (default ``frames``) samples the test laps more sparsely. Returns the scene folder.
     """
     out = Path(out)
     if frames < 1 or train_seqs < 0 or test_seqs < 0 or train_seqs + test_seqs < 1:
@@ -440,13 +443,17 @@ def synth_scene(out: str | Path, frames: int = 300, train_seqs: int = 2, test_se
         seqs = train_seqs + test_seqs
         if workers is None:
             workers = cpu_threads() if frames * seqs >= 200 else 1
-        seq_poses = [make_trajectory(seed * 1000 + s + 1, frames, room) for s in range(seqs)]
-        rngs = [np.random.default_rng(seed * 1000 + 500 + s) for s in range(seqs)]
-        gains = [1.0 + 0.2 * _smooth(rng, np.linspace(0, 1, frames)) for rng in rngs]
+        trajectories = list(trajectory_seeds) if trajectory_seeds is not None else list(range(seqs))
+        if len(trajectories) != seqs:
+            raise InputError(f"synth: {len(trajectories)} trajectory seeds for {seqs} sequences")
+        lengths = [frames if s < train_seqs else (test_frames or frames) for s in range(seqs)]
+        seq_poses = [make_trajectory(seed * 1000 + t + 1, n, room) for t, n in zip(trajectories, lengths)]
+        rngs = [np.random.default_rng(seed * 1000 + 500 + t) for t in trajectories]
+        gains = [1.0 + 0.2 * _smooth(rng, np.linspace(0, 1, n)) for rng, n in zip(rngs, lengths)]
         for s in range(seqs):
             (tmp / f"seq-{s + 1:02d}").mkdir()
-        bar = tqdm(total=frames * seqs, desc="synth: rendering", unit="frame", disable=not progress)
-        for s, i, rgb, depth in _rendered(room, seed, room_size, K, width, height, seq_poses, min(workers, frames * seqs),
+        bar = tqdm(total=sum(lengths), desc="synth: rendering", unit="frame", disable=not progress)
+        for s, i, rgb, depth in _rendered(room, seed, room_size, K, width, height, seq_poses, min(workers, sum(lengths)),
                                      texture_seed):
             if nuisance and s >= train_seqs:  # in frame order, so the noise is the same whatever the workers
                 rgb = add_nuisance(rngs[s], rgb, gains[s][i])
@@ -458,6 +465,8 @@ def synth_scene(out: str | Path, frames: int = 300, train_seqs: int = 2, test_se
                 "train_sequences": train_seqs, "test_sequences": test_seqs, "width": width, "height": height,
                 "nuisance": nuisance, "room_extent_m": room.extent.round(4).tolist(), "texture_seed": texture_seed,
                 "layout": layout}
+        if trajectory_seeds is not None or test_frames:
+            meta.update(trajectory_seeds=trajectories, test_frames=test_frames or frames)
         (tmp / "synth.json").write_text(json.dumps(meta, indent=2) + "\n")
         if layout != "7scenes":  # rendered as 7-Scenes, then rewritten in the other layout beside it
             converted = tmp.with_name(tmp.name + "-" + layout)
