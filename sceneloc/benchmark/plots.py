@@ -50,8 +50,11 @@ class Axes:
         v = self.y1 - (y - self.ylim[0]) / (self.ylim[1] - self.ylim[0]) * (self.y1 - self.y0)
         return np.stack([u, v], -1)
 
-    def frame(self, xlabel: str, ylabel: str, title: str, xticks=None, yticks=None, grid: bool = True) -> None:
+    def frame(self, xlabel: str, ylabel: str, title: str, xticks=None, yticks=None, grid: bool = True,
+              xfmt=None, yfmt=None) -> None:
+        """Ticks, grid, labels and title; ``xfmt``/``yfmt`` label a tick value (log axes: ``10 ** t``)."""
         img = self.img
+        xfmt, yfmt = xfmt or _fmt, yfmt or _fmt
         xticks = nice_ticks(*self.xlim) if xticks is None else xticks
         yticks = nice_ticks(*self.ylim) if yticks is None else yticks
         for t in xticks:
@@ -61,7 +64,7 @@ class Axes:
             if grid:
                 cv2.line(img, (u, self.y0), (u, self.y1), (225, 225, 225), 1)
             cv2.line(img, (u, self.y1), (u, self.y1 + 6), (0, 0, 0), 1)
-            s = _fmt(t)
+            s = xfmt(t)
             (w, h), _ = cv2.getTextSize(s, FONT, 0.45, 1)
             cv2.putText(img, s, (u - w // 2, self.y1 + 10 + h), FONT, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
         for t in yticks:
@@ -71,7 +74,7 @@ class Axes:
             if grid:
                 cv2.line(img, (self.x0, v), (self.x1, v), (225, 225, 225), 1)
             cv2.line(img, (self.x0 - 6, v), (self.x0, v), (0, 0, 0), 1)
-            s = _fmt(t)
+            s = yfmt(t)
             (w, h), _ = cv2.getTextSize(s, FONT, 0.45, 1)
             cv2.putText(img, s, (self.x0 - 10 - w, v + h // 2), FONT, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
         cv2.rectangle(img, (self.x0, self.y0), (self.x1, self.y1), (0, 0, 0), 1)
