@@ -15,8 +15,9 @@ them against frames (log axes), ``--docs`` rewrites the marked section of docs/r
 
     python benchmarks/bench_scale.py --out runs/scale --docs docs/results.md
 
-Scenes are rendered at 320x240 by default (sceneloc trains at that size either way; SIFT maps 640x480 frames
-4x slower, which at 7,000 frames is most of an hour on 2 cores): ``--width 640 --height 480`` for 7-Scenes' size.
+Scenes are stored at 320x240 by default, rendered at twice that and area-averaged, as a 7-Scenes frame resized to
+sceneloc's training size is (sceneloc trains at that size either way; SIFT maps 640x480 frames 4x slower, which at
+7,000 frames is most of an hour on 2 cores): ``--width 640 --height 480`` for 7-Scenes' size.
 """
 from __future__ import annotations
 
@@ -46,6 +47,9 @@ import common  # noqa: E402
 METHODS = ("sceneloc", "sceneloc_network", "sift")
 FRAMES_PER_LAP = 300
 TEST_FRAMES = 300  # about this many test frames at every size
+# rendered at twice the size and area-averaged: a 320x240 render of single ray samples aliases the textures, and
+# the network alone then localized 16% of the default room's test lap within 5 cm / 5° (keyframes: 94%)
+SUPERSAMPLE = 2
 SECTION_START, SECTION_END = "<!-- scale:start -->", "<!-- scale:end -->"
 
 
@@ -56,18 +60,20 @@ def scene_for(kind: str, frames: int, root: Path, width: int, height: int) -> tu
         # the default room's laps 0 and 1 train and lap 2 tests; more laps come after them
         seeds = [0, 1] + list(range(3, laps + 1)) + [2]
         folder = root / f"dense_{laps * FRAMES_PER_LAP}"
-        want = {"train_sequences": laps, "trajectory_seeds": seeds, "width": width, "height": height}
+        want = {"train_sequences": laps, "trajectory_seeds": seeds, "width": width, "height": height,
+                "supersample": SUPERSAMPLE}
         if not _matches(folder, want):
             synth_scene(folder, frames=FRAMES_PER_LAP, train_seqs=laps, test_seqs=1, width=width, height=height,
-                        trajectory_seeds=seeds, test_frames=TEST_FRAMES, overwrite=True)
+                        trajectory_seeds=seeds, test_frames=TEST_FRAMES, overwrite=True, progress=False,
+                        supersample=SUPERSAMPLE)
         return folder, laps * FRAMES_PER_LAP
     rooms = max(1, round(frames / (2 * FRAMES_PER_LAP)))
     folder = root / f"wide_{rooms * 2 * FRAMES_PER_LAP}"
     test_frames = max(25, TEST_FRAMES // rooms)
-    want = {"rooms": rooms, "test_frames": test_frames, "width": width, "height": height}
+    want = {"rooms": rooms, "test_frames": test_frames, "width": width, "height": height, "supersample": SUPERSAMPLE}
     if not _matches(folder, want):
         synth_building(folder, rooms=rooms, frames=FRAMES_PER_LAP, test_frames=test_frames, width=width,
-                       height=height, overwrite=True)
+                       height=height, overwrite=True, progress=False, supersample=SUPERSAMPLE)
     return folder, rooms * 2 * FRAMES_PER_LAP
 
 
@@ -92,7 +98,7 @@ def run_measured(cmd: list[str], log: Path) -> tuple[int, float, float]:
 def measure(scene: Path, name: str, out: Path) -> dict:
     """Both runs on one scene: the metrics per method, and the build's stages, peak RSS and map bytes."""
     entry: dict = {"methods": {}}
-    for group, methods in (("sceneloc", "sceneloc,sceneloc_network"), ("sift", "sift")):
+    for group, methods in (("sceneloc", "sceneloc"), ("sift", "sift")):  # sceneloc brings its network alone
         run_out = out / name / group
         cmd = [sys.executable, "-m", "sceneloc", "benchmark", str(scene), "--methods", methods, "--out", str(run_out),
                "--quiet"]

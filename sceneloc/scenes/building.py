@@ -31,7 +31,7 @@ def room_offsets(rooms: int) -> np.ndarray:
 
 def synth_building(out: str | Path, rooms: int, frames: int = 300, train_seqs: int = 2, test_seqs: int = 1,
                    test_frames: int | None = None, width: int = 640, height: int = 480, seed: int = 0,
-                   overwrite: bool = False, progress: bool = True) -> Path:
+                   overwrite: bool = False, progress: bool = True, supersample: int = 1) -> Path:
     """Render ``rooms`` rooms of ``train_seqs`` + ``test_seqs`` sequences each into one scene at ``out``
     (written beside it and renamed at the end). Sequences run room by room: room k's are
     ``seq-{k * (train_seqs + test_seqs) + 1:02d}`` on."""
@@ -49,7 +49,7 @@ def synth_building(out: str | Path, rooms: int, frames: int = 300, train_seqs: i
         for k in range(rooms):
             room_dir = synth_scene(tmp / f"room-{k}", frames=frames, train_seqs=train_seqs, test_seqs=test_seqs,
                                    width=width, height=height, seed=seed + k, test_frames=test_frames,
-                                   progress=progress)
+                                   progress=progress, supersample=supersample)
             for s in range(seqs):
                 dst = tmp / f"seq-{k * seqs + s + 1:02d}"
                 os.replace(room_dir / f"seq-{s + 1:02d}", dst)
@@ -65,7 +65,7 @@ def synth_building(out: str | Path, rooms: int, frames: int = 300, train_seqs: i
         meta = {"generator": "sceneloc.scenes.building", "rooms": rooms, "seed": seed, "frames_per_sequence": frames,
                 "train_sequences_per_room": train_seqs, "test_sequences_per_room": test_seqs,
                 "test_frames": test_frames or frames, "width": width, "height": height,
-                "room_offsets_m": offsets.tolist()}
+                "room_offsets_m": offsets.tolist(), "supersample": supersample}
         (tmp / "synth.json").write_text(json.dumps(meta, indent=2) + "\n")
         if out.exists():
             shutil.rmtree(out)

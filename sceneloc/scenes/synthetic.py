@@ -23,7 +23,7 @@ import trimesh
 from tqdm import tqdm
 
 from sceneloc.errors import InputError
-from sceneloc.geometry import intrinsics_matrix, invert_rigid, look_at
+from sceneloc.geometry import intrinsics_matrix, invert_rigid, look_at, scale_intrinsics
 from sceneloc.runtime import cpu_threads
 from sceneloc.scenes.cambridge import write_cambridge
 from sceneloc.scenes.sevenscenes import load_scene, write_frame, write_scene_files
@@ -399,6 +399,15 @@ def _rendered(room: Room, seed: int, room_size, K: np.ndarray, width: int, heigh
         pool.join()
 
 
+def _block_depth(depth_hw: np.ndarray, s: int) -> np.ndarray:
+    """Depth of each s x s block, centred where the stored pixel is: the samples' mean where they lie on one
+    surface (within 1% of each other), else 0 (invalid), so that no depth edge gives a point between surfaces."""
+    h, w = depth_hw.shape[0] // s, depth_hw.shape[1] // s
+    blocks = depth_hw[:h * s, :w * s].reshape(h, s, w, s)
+    lo, hi, mean = blocks.min(axis=(1, 3)), blocks.max(axis=(1, 3)), blocks.mean(axis=(1, 3))
+    return np.where((lo > 0) & (hi - lo <= 0.01 * mean), mean, 0.0).astype(depth_hw.dtype)
+
+
 def is_rendered(folder: str | Path, **params) -> bool:
     """Whether ``folder`` holds a scene from this renderer (``GENERATOR_VERSION``) whose ``synth.json`` has
     these parameters (``seed=0, frames_per_sequence=300, ...``), so that it can be reused instead of rendered."""
@@ -413,7 +422,8 @@ def synth_scene(out: str | Path, frames: int = 300, train_seqs: int = 2, test_se
                 height: int = 480, seed: int = 0, nuisance: bool = False, focal: float | None = None,
                 overwrite: bool = False, progress: bool = True, room_size: tuple[float, float, float] | None = None,
                 workers: int | None = None, texture_seed: int | None = None, layout: str = "7scenes",
-                trajectory_seeds: list[int] | None = None, test_frames: int | None = None) -> Path:
+                trajectory_seeds: list[int] | None = None, test_frames: int | None = None,
+                supersample: int = 1) -> Path:
     """Render a synthetic scene into ``out`` in the 7-Scenes layout (plus intrinsics files).
 
     The scene is written to a temporary folder beside ``out`` and renamed at the end, so an interrupted
@@ -423,7 +433,9 @@ def synth_scene(out: str | Path, frames: int = 300, train_seqs: int = 2, test_se
     ``cambridge`` (no depth; :func:`sceneloc.scenes.cambridge.write_cambridge`) or ``12scenes``
     (:func:`sceneloc.scenes.twelvescenes.write_twelve`). ``trajectory_seeds`` names each sequence's trajectory
     (default: sequence s has trajectory s), so that scenes with more training laps can keep the same test lap;
-    ``test_frames`` (default ``frames``) samples the test laps more sparsely. Returns the scene folder.
+    ``test_frames`` (default ``frames``) samples the test laps more sparsely. ``supersample`` renders at that many
+    times the size and stores the frames area-averaged down to ``width`` x ``height`` (depth: the nearest sample),
+    as a camera's optics and a resize do: single ray samples alias the textures. Returns the scene folder.
     """
     out = Path(out)
     if frames < 1 or train_seqs < 0 or test_seqs < 0 or train_seqs + test_seqs < 1:
@@ -453,8 +465,14 @@ def synth_scene(out: str | Path, frames: int = 300, train_seqs: int = 2, test_se
         for s in range(seqs):
             (tmp / f"seq-{s + 1:02d}").mkdir()
         bar = tqdm(total=sum(lengths), desc="synth: rendering", unit="frame", disable=not progress)
-        for s, i, rgb, depth in _rendered(room, seed, room_size, K, width, height, seq_poses, min(workers, sum(lengths)),
-                                     texture_seed):
+        if supersample < 1:
+            raise InputError(f"synth: supersample must be at least 1, got {supersample}")
+        K_render = scale_intrinsics(K, supersample, supersample)
+        for s, i, rgb, depth in _rendered(room, seed, room_size, K_render, width * supersample, height * supersample,
+                                          seq_poses, min(workers, sum(lengths)), texture_seed):
+            if supersample > 1:
+                rgb = cv2.resize(rgb, (width, height), interpolation=cv2.INTER_AREA)
+                depth = _block_depth(depth, supersample)
             if nuisance and s >= train_seqs:  # in frame order, so the noise is the same whatever the workers
                 rgb = add_nuisance(rngs[s], rgb, gains[s][i])
             write_frame(tmp / f"seq-{s + 1:02d}", i, rgb, depth, seq_poses[s][i])
@@ -465,6 +483,8 @@ def synth_scene(out: str | Path, frames: int = 300, train_seqs: int = 2, test_se
                 "train_sequences": train_seqs, "test_sequences": test_seqs, "width": width, "height": height,
                 "nuisance": nuisance, "room_extent_m": room.extent.round(4).tolist(), "texture_seed": texture_seed,
                 "layout": layout}
+        if supersample > 1:
+            meta["supersample"] = supersample
         if trajectory_seeds is not None or test_frames:
             meta.update(trajectory_seeds=trajectories, test_frames=test_frames or frames)
         (tmp / "synth.json").write_text(json.dumps(meta, indent=2) + "\n")

@@ -122,3 +122,25 @@ def test_is_rendered_reuses_only_a_scene_with_the_same_parameters(tiny_scene, tm
     assert not is_rendered(copy, seed=3)  # another renderer version
     (copy / "synth.json").write_text("{ damaged")
     assert not is_rendered(copy)
+
+
+def test_supersampled_frames_are_the_larger_render_averaged(tmp_path):
+    import cv2
+
+    from sceneloc.scenes.synthetic import synth_scene
+
+    big = load_scene(synth_scene(tmp_path / "big", frames=2, train_seqs=1, test_seqs=0, width=128, height=96,
+                                 progress=False))
+    small = load_scene(synth_scene(tmp_path / "small", frames=2, train_seqs=1, test_seqs=0, width=64, height=48,
+                                   supersample=2, progress=False))
+    np.testing.assert_allclose(small.K, big.K * [[0.5], [0.5], [1]])
+    for fb, fs in zip(big.train, small.train):
+        rgb = cv2.resize(big.load_color(fb), (64, 48), interpolation=cv2.INTER_AREA)
+        assert np.abs(small.load_color(fs).astype(int) - rgb).max() <= 1
+        # a stored depth is the surface at the stored pixel's centre: between the four samples around it
+        d_small, d_big = small.load_depth(fs), big.load_depth(fb)
+        valid = d_small > 0
+        assert valid.mean() > 0.8
+        blocks = d_big.reshape(48, 2, 64, 2)
+        lo, hi = blocks.min(axis=(1, 3)), blocks.max(axis=(1, 3))
+        assert np.all((d_small[valid] >= lo[valid] - 1e-3) & (d_small[valid] <= hi[valid] + 1e-3))
