@@ -9,10 +9,14 @@ from __future__ import annotations
 
 import numpy as np
 
-# 0.18 of the view distance: on the default room's 600 training views (view distance 2 m) this gives 74 keyframes,
-# about the 75 evenly spaced ones it had (docs/experiments/2026-12-21_scenes-of-real-size.md); 23 laps of that
-# room (6,900 views) need 237
+# 0.18 of the view distance: on the default room's 600 training views (view distance 2 m) alone this gives 74
+# keyframes, about the 75 evenly spaced ones it had (docs/experiments/2026-12-21_scenes-of-real-size.md); 23 laps
+# of that room (6,900 views) need 237
 COVER_SHARE = 0.18
+# the evenly spaced views every scene keeps at least (all of them where it has fewer): 75 measured best on the
+# default room (docs/experiments/2026-12-18_guided-matching-75-keyframes.md), and coverage alone would give the
+# real suite's small scenes fewer than they had (tum_fr1_rpy 16 instead of 75, dino_ring 19 instead of 35)
+MIN_KEYFRAMES = 75
 
 
 def pose_points(world_from_cam_n44: np.ndarray, view_distance: float) -> tuple[np.ndarray, np.ndarray]:
@@ -21,10 +25,11 @@ def pose_points(world_from_cam_n44: np.ndarray, view_distance: float) -> tuple[n
     return centres, centres + view_distance * world_from_cam_n44[:, :3, 2]
 
 
-def greedy_cover(world_from_cam_n44: np.ndarray, view_distance: float, radius_share: float = COVER_SHARE) -> np.ndarray:
-    """Indices of views, in their order, such that every view is within the radius of one of them (itself
-    included): a view becomes a keyframe when none before it covers it. In video order this keeps the views
-    where the camera went, not the outlying ones that farthest-point sampling would prefer."""
+def greedy_cover(world_from_cam_n44: np.ndarray, view_distance: float, radius_share: float = COVER_SHARE,
+                 start: np.ndarray | list[int] = ()) -> np.ndarray:
+    """Indices of views (sorted) such that every view is within the radius of one of them (itself included):
+    the ``start`` views, then each view, in order, that none picked before covers. In video order this keeps
+    the views where the camera went, not the outlying ones that farthest-point sampling would prefer."""
     n = len(world_from_cam_n44)
     if n == 0:
         return np.zeros(0, np.int64)
@@ -32,8 +37,12 @@ def greedy_cover(world_from_cam_n44: np.ndarray, view_distance: float, radius_sh
     r2 = (radius_share * view_distance) ** 2
     kc = np.empty((n, 3))
     kp = np.empty((n, 3))
-    picked = []
+    picked = [int(i) for i in start]
+    kc[:len(picked)], kp[:len(picked)] = c[picked], p[picked]
+    taken = set(picked)
     for i in range(n):
+        if i in taken:
+            continue
         if picked:
             k = len(picked)
             near = (((kc[:k] - c[i]) ** 2).sum(1) <= r2) & (((kp[:k] - p[i]) ** 2).sum(1) <= r2)
@@ -41,31 +50,33 @@ def greedy_cover(world_from_cam_n44: np.ndarray, view_distance: float, radius_sh
                 continue
         kc[len(picked)], kp[len(picked)] = c[i], p[i]
         picked.append(i)
-    return np.array(picked, np.int64)
+    return np.array(sorted(picked), np.int64)
 
 
 def covering_keyframes(world_from_cam_n44: np.ndarray, view_distance: float, cap: int,
-                       radius_share: float = COVER_SHARE) -> tuple[np.ndarray, float]:
-    """(indices of keyframes covering the views, the radius share used): :func:`greedy_cover` at
-    ``radius_share``, or where that needs more than ``cap`` keyframes, at the smallest radius that needs at most
-    ``cap`` (bisection: the count falls as the radius grows)."""
-    if cap <= 0 or not len(world_from_cam_n44):
+                       radius_share: float = COVER_SHARE, floor: int = MIN_KEYFRAMES) -> tuple[np.ndarray, float]:
+    """(indices of keyframes, the radius share used): ``floor`` evenly spaced views (all where there are fewer)
+    and the views :func:`greedy_cover` adds at ``radius_share`` so that every view is covered; where that is more
+    than ``cap``, the smallest radius that needs at most ``cap`` (bisection: the count falls as the radius grows)."""
+    n = len(world_from_cam_n44)
+    if cap <= 0 or not n:
         return np.zeros(0, np.int64), radius_share
-    idx = greedy_cover(world_from_cam_n44, view_distance, radius_share)
+    start = evenly_spaced(n, min(floor, cap))
+    idx = greedy_cover(world_from_cam_n44, view_distance, radius_share, start)
     if len(idx) <= cap:
         return idx, radius_share
     lo, hi = radius_share, radius_share * 2
-    while len(greedy_cover(world_from_cam_n44, view_distance, hi)) > cap:
+    while len(greedy_cover(world_from_cam_n44, view_distance, hi, start)) > cap:
         lo, hi = hi, hi * 2
         if hi > 1e3:  # every view the same pose: one keyframe covers them all long before this
             break
     for _ in range(12):
         mid = 0.5 * (lo + hi)
-        if len(greedy_cover(world_from_cam_n44, view_distance, mid)) > cap:
+        if len(greedy_cover(world_from_cam_n44, view_distance, mid, start)) > cap:
             lo = mid
         else:
             hi = mid
-    return greedy_cover(world_from_cam_n44, view_distance, hi)[:cap], hi
+    return greedy_cover(world_from_cam_n44, view_distance, hi, start)[:cap], hi
 
 
 def evenly_spaced(n: int, k: int) -> np.ndarray:

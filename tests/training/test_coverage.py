@@ -41,8 +41,18 @@ def test_a_cap_widens_the_radius_and_still_covers():
     assert len(idx) <= 60 and share > 0.18
     assert np.all(coverage_radius(w, idx, 2.0) <= share + 1e-9)
     idx2, share2 = covering_keyframes(w, 2.0, cap=10_000)
-    assert share2 == 0.18 and len(idx2) == len(greedy_cover(w, 2.0))
+    assert share2 == 0.18 and np.all(coverage_radius(w, idx2, 2.0) <= 0.18 + 1e-9)
+    assert set(evenly_spaced(len(w), 75)) <= set(idx2)  # the floor's evenly spaced views, then what covers the rest
     assert len(covering_keyframes(w, 2.0, cap=0)[0]) == 0
+
+
+def test_small_scenes_keep_their_evenly_spaced_keyframes():
+    # a camera turning in place covers little ground: coverage alone would keep a handful, the floor keeps 75
+    w = _circle(181, radius=0.05)
+    idx, _ = covering_keyframes(w, 2.0, cap=1000)
+    assert list(idx) == list(evenly_spaced(181, 75))
+    assert list(covering_keyframes(w[:30], 2.0, cap=1000)[0]) == list(range(30))
+    assert len(covering_keyframes(w, 2.0, cap=20)[0]) == 20
 
 
 def test_evenly_spaced():
