@@ -201,6 +201,28 @@ def update_docs(doc: Path, text: str) -> None:
     write_text_atomic(doc, f"{head}{SECTION_START}\n{text}{SECTION_END}{tail}")
 
 
+def report_only(args) -> int:
+    """Table, plots and docs from result files: their entries, and the one-room scene in the wide series too."""
+    docs = [json.loads(Path(p).read_text()) for p in args.report]
+    entries = [e for d in docs for e in d["entries"]]
+    room = next((e for e in entries if e["frames"] == 2 * FRAMES_PER_LAP), None)
+    if room is not None and any(e["kind"] == "wide" for e in entries) and \
+            not any(e["kind"] == "wide" and e["frames"] == room["frames"] for e in entries):
+        entries.append(dict(room, kind="wide"))  # one room of the building is the default room
+    entries.sort(key=lambda e: (e["kind"], e["frames"]))
+    env, first = docs[0]["environment"], docs[0]
+    header = (f"Scaling benchmark, commits {', '.join(sorted({d['commit'] or '?' for d in docs}))}, {env['cpu']} "
+              f"({env['cpu_count']} cores, bf16 {'yes' if env['cpu_fast_bf16'] else 'no'}), scenes "
+              f"{first['width']}x{first['height']}; " + "; ".join(f"`{d['command']}`" for d in docs) + ":")
+    write_text_atomic(args.out / "scale.md", table(entries, header))
+    for kind in sorted({e["kind"] for e in entries}):
+        write_png(args.out / f"scale_{kind}.png", plot(entries, kind))
+    if args.docs:
+        update_docs(args.docs, (args.out / "scale.md").read_text())
+    print((args.out / "scale.md").read_text())
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--out", type=Path, default=Path("runs/scale"))
@@ -210,9 +232,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--width", type=int, default=320)
     p.add_argument("--height", type=int, default=240)
     p.add_argument("--docs", type=Path, default=None, help="rewrite the marked section of this file (docs/results.md)")
+    p.add_argument("--report", type=Path, nargs="+", default=None, metavar="JSON",
+                   help="measure nothing: the table, plots and docs section of these results together (runs of "
+                        "other kinds or sizes; the smallest dense scene stands for one room of the wide series)")
     common.add_results_argument(p)
     args = p.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
+    if args.report:
+        return report_only(args)
     scenes_dir = args.scenes_dir or args.out / "scenes"
     entries, measured = [], {}
     for kind in args.kinds.split(","):
