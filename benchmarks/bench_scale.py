@@ -241,7 +241,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.report:
         return report_only(args)
     scenes_dir = args.scenes_dir or args.out / "scenes"
-    entries, measured = [], {}
+    entries, measured, path = [], {}, common.results_path("bench_scale", args.results)
     for kind in args.kinds.split(","):
         for size in (int(s) for s in args.sizes.split(",")):
             folder, frames = scene_for(kind, size, scenes_dir, args.width, args.height)
@@ -256,8 +256,7 @@ def main(argv: list[str] | None = None) -> int:
                       f"bf16 {'yes' if env['cpu_fast_bf16'] else 'no'}), scenes {args.width}x{args.height}, "
                       f"`{shlex.join(['python', *sys.argv])}`:")
             write_text_atomic(args.out / "scale.md", table(entries, header))
-            path = common.write_results(common.results_path("bench_scale", args.results) if not entries[:-1] else path,
-                                        {"width": args.width, "height": args.height, "entries": entries})
+            common.write_results(path, {"width": args.width, "height": args.height, "entries": entries})
     for kind in {e["kind"] for e in entries}:
         write_png(args.out / f"scale_{kind}.png", plot(entries, kind))
     if args.docs:
