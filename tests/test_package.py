@@ -9,7 +9,7 @@ PACKAGE = Path(__file__).resolve().parents[1] / "sceneloc"
 # cli -> benchmark / serve -> training -> localization -> network / mapping -> scenes -> foundations (CONTRIBUTING.md)
 LAYERS = {"cli": 6, "benchmark": 5, "serve": 5, "training": 4, "localization": 3, "network": 2, "mapping": 2,
           "scenes": 1}
-FOUNDATIONS = 0  # errors, files, geometry, runtime and the package itself
+FOUNDATIONS = 0  # errors, files, geometry, options, runtime and the package itself
 
 
 def module_name(path: Path) -> str:

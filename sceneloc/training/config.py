@@ -5,20 +5,16 @@ Each default is a decision; the figures behind it are in docs/method.md and the 
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 from sceneloc.network.encoders import ENCODERS
 from sceneloc.network.keyframes import MAX_KEYFRAMES
+from sceneloc.options import option
 
 
 def minutes_value(text: str) -> float | str:
     """A ``--minutes`` value: "auto" or a number of minutes."""
     return "auto" if str(text).strip().lower() == "auto" else float(text)
-
-
-def option(default, help: str, type=None, choices=None):
-    """A config field with its command-line help (``type``: the flag's type where the default is None)."""
-    return field(default=default, metadata={"help": help, "type": type, "choices": choices})
 
 
 @dataclass
