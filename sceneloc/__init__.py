@@ -17,6 +17,7 @@ _LAZY = {
     "train": "sceneloc.training.trainer", "TrainConfig": "sceneloc.training.config",
     "TrainResult": "sceneloc.training.trainer",
     "Localizer": "sceneloc.localization.localizer", "LocalizationResult": "sceneloc.localization.localizer",
+    "LocalizerConfig": "sceneloc.localization.config",
     "run_benchmark": "sceneloc.benchmark.run",
     "export_point_cloud": "sceneloc.network.export",
 }

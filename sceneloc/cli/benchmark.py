@@ -7,9 +7,9 @@ import sys
 from pathlib import Path
 
 from sceneloc.benchmark.run import METHODS, PARALLEL_MIN_CORES, run_benchmark
-from sceneloc.cli.common import add_device_argument
+from sceneloc.cli.common import add_config_argument, add_device_argument
 from sceneloc.errors import InputError
-from sceneloc.localization.localizer import PRECISIONS, REFINEMENTS
+from sceneloc.localization.config import LocalizerConfig
 from sceneloc.training.config import minutes_value
 
 
@@ -46,10 +46,10 @@ def add_parser(sub) -> None:
                        help="build the sift map on one core while sceneloc trains on the others (the default "
                             f"with {PARALLEL_MIN_CORES} or more cores)")
 
-    p.add_argument("--precision", choices=PRECISIONS, default="auto",
-                   help="sceneloc's query encoder (as `sceneloc localize --precision`)")
-    p.add_argument("--refine", choices=REFINEMENTS, default="auto",
-                   help="sceneloc's last step (as `sceneloc localize --refine`)")
+    # the localizer's options again: default and choices from LocalizerConfig
+    add_config_argument(p, LocalizerConfig, "precision", help="sceneloc's query encoder (as `sceneloc localize "
+                                                              "--precision`)")
+    add_config_argument(p, LocalizerConfig, "refine", help="sceneloc's last step (as `sceneloc localize --refine`)")
     add_cluster_arguments(p)
     p.add_argument("--checkpoint-minutes", type=float, default=None,
                    help="minutes between sceneloc's training checkpoints (a retried Ray task resumes from the last)")

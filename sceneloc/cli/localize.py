@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import sys
@@ -12,18 +13,11 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
-from sceneloc.cli.common import add_device_argument
+from sceneloc.cli.common import add_config_argument, add_config_arguments, add_device_argument, config_values, flag_of
 from sceneloc.errors import InputError
 from sceneloc.files import write_text_atomic
-from sceneloc.localization.lens import LENS_MODES
-from sceneloc.localization.localizer import (
-    DEFAULT_MIN_INLIER_RATIO,
-    DEFAULT_THRESHOLD_PX,
-    PRECISIONS,
-    REFINEMENTS,
-    LocalizationResult,
-    Localizer,
-)
+from sceneloc.localization.config import LocalizerConfig
+from sceneloc.localization.localizer import LocalizationResult, Localizer
 from sceneloc.localization.output import query_timestamps, selection_json, table, to_json, tum_lines, txt_lines
 from sceneloc.localization.queries import CameraOption, Query, gather_queries, parse_intrinsics
 from sceneloc.localization.selection import DEFAULT_TOP_K, SceneSelector
@@ -47,28 +41,15 @@ def add_parser(sub) -> None:
     cam.add_argument("--intrinsics", metavar="FX,FY,CX,CY[,K1,K2,P1,P2[,K3]]",
                      help="intrinsics in pixels of the given images, optionally with OpenCV's distortion "
                           "coefficients (the images are then undistorted by OpenCV)")
-    p.add_argument("--camera", choices=LENS_MODES, default="auto",
-                   help="the lens of the map the model was trained on: auto = undistort images of the map camera's "
-                        "size (without --focal/--intrinsics) as the training images were; map = require it; "
-                        "none = take every image as a pinhole image")
+    add_config_argument(p, LocalizerConfig, "lens")  # --camera, next to the other camera flags
     p.add_argument("--out", help="output file (written atomically); without it a table is printed")
     p.add_argument("--format", choices=["json", "txt", "tum"],
                    help="output format (default: from --out's suffix, else json); tum = 'timestamp tx ty tz qx qy qz "
                         "qw' camera-to-world lines (TUM RGB-D, evo), timestamps from TUM frames or numeric file names")
-    p.add_argument("--threshold", type=float, default=DEFAULT_THRESHOLD_PX,
-                   help="RANSAC inlier threshold in pixels at 640-pixel image width (scaled to each image)")
-    p.add_argument("--iterations", type=int, default=None, help="maximum RANSAC iterations (default 1000)")
-    p.add_argument("--min-inlier-ratio", type=float, default=DEFAULT_MIN_INLIER_RATIO,
-                   help="fewer inliers than this fraction of the network's cells: failed (chance level)")
+    add_config_arguments(p, LocalizerConfig, skip=("lens",))  # the localizer's options: LocalizerConfig's fields
     p.add_argument("--threads", type=int, default=None,
                    help="CPU threads for the network (default: torch's choice); on cores shared with other jobs "
                         "1 can be much faster (benchmarks/bench_localize.py)")
-    p.add_argument("--precision", choices=PRECISIONS, default="auto",
-                   help="the encoder's arithmetic: auto = int8 on a CPU when the model has its calibration "
-                        "(faster, within about a frame in 300 of fp32's accuracy), else fp32")
-    p.add_argument("--refine", choices=REFINEMENTS, default="auto",
-                   help="auto = refine each pose with corner matches (ORB; SIFT in photo collections) against the "
-                        "model's keyframes where it has them (more precise, and finds poses the network missed), none = the network's pose only")
     p.add_argument("--sequence", action="store_true",
                    help="the images are consecutive frames of one camera, in the order given: each is localized "
                         "with a motion prior from the poses before it (falling back to full relocalization where "
@@ -84,9 +65,8 @@ def add_parser(sub) -> None:
 
 
 TOKEN_ENV = "SCENELOC_TOKEN"
-# what a service decides for itself: with --server these must keep their defaults
-_LOCAL_ONLY = {"threshold": DEFAULT_THRESHOLD_PX, "iterations": None, "min_inlier_ratio": DEFAULT_MIN_INLIER_RATIO,
-               "threads": None, "precision": "auto", "refine": "auto", "camera": "auto", "device": "auto"}
+# what a service decides for itself: with --server these (and every LocalizerConfig flag) must keep their defaults
+_LOCAL_ONLY = {"threads": None, "device": "auto"}
 
 
 def run(args) -> int:
@@ -97,8 +77,8 @@ def run(args) -> int:
 
     if args.focal is not None and not (math.isfinite(args.focal) and args.focal > 0):
         raise InputError(f"--focal {args.focal:g}: must be a positive number of pixels")
-    if not (math.isfinite(args.threshold) and args.threshold > 0):
-        raise InputError(f"--threshold {args.threshold:g}: must be a positive number of pixels")
+    if not (math.isfinite(args.threshold_px) and args.threshold_px > 0):
+        raise InputError(f"--threshold {args.threshold_px:g}: must be a positive number of pixels")
     K, dist = parse_intrinsics(args.intrinsics) if args.intrinsics else (None, None)
     camera = CameraOption(focal=args.focal, K=K, dist=dist)
     fmt = args.format or ("txt" if args.out and args.out.lower().endswith(".txt") else "json")
@@ -106,9 +86,7 @@ def run(args) -> int:
     timestamps = query_timestamps(queries) if fmt == "tum" else None
     if not 0 <= args.min_inlier_ratio < 1:
         raise InputError(f"--min-inlier-ratio {args.min_inlier_ratio:g}: must be in [0, 1)")
-    options = dict(device=args.device, threshold_px=args.threshold, iterations=args.iterations,
-                   min_inlier_ratio=args.min_inlier_ratio, camera=camera, precision=args.precision,
-                   refine=args.refine, lens=args.camera)
+    options = dict(device=args.device, camera=camera, config=LocalizerConfig(**config_values(args, LocalizerConfig)))
     show = len(queries) > 1 and sys.stderr.isatty()
     if args.server:
         results, settings, extra = *_on_server(args, queries, show), {"server": args.server, "scene": args.model}
@@ -121,7 +99,7 @@ def run(args) -> int:
         bar = tqdm(queries, desc="localize", unit="img", disable=not show)
         results = list(localize_sequence(loc, bar) if args.sequence else
                        (loc.localize(q.path, name=q.name, query=q) for q in bar))
-        settings, extra = (args.model, args.threshold, loc.precision, loc.refine), {}
+        settings, extra = (args.model, args.threshold_px, loc.precision, loc.refine), {}
     _check_bad_input(results)
     n_ok = sum(r.ok for r in results)
     if args.out:
@@ -149,9 +127,11 @@ def _on_server(args, queries, show: bool) -> tuple[list[LocalizationResult], tup
     """Each image through a running service (sceneloc.client): the results, and the service's settings as
     (model, threshold_px_at_640, precision, refine). An image the service refuses (400, 413, 422) becomes a
     failed result with the service's reason, as a bad image does here; other errors end the command."""
-    changed = [k for k, v in _LOCAL_ONLY.items() if getattr(args, k) != v]
+    changed = [flag_of(f) if getattr(args, f.name) or not isinstance(f.default, bool) else f"--no-{flag_of(f)[2:]}"
+               for f in dataclasses.fields(LocalizerConfig) if getattr(args, f.name) != f.default]
+    changed += [f"--{k}" for k, v in _LOCAL_ONLY.items() if getattr(args, k) != v]
     if changed:
-        raise InputError(f"--server: {', '.join('--' + k.replace('_', '-') for k in changed)} cannot be set here "
+        raise InputError(f"--server: {', '.join(changed)} cannot be set here "
                          f"(the service's own settings hold: see sceneloc serve --help)")
     if args.intrinsics and len(args.intrinsics.split(",")) > 4:
         raise InputError("--server: --intrinsics with distortion coefficients cannot be sent; undistort the images "
@@ -204,7 +184,7 @@ def _run_selection(args, queries, options: dict, fmt: str, show: bool, timestamp
     first = next(iter(selector.localizers.values()))
 
     def as_json() -> str:
-        return json.dumps(selection_json(selections, args.model, selector.scenes, args.threshold, selector.top_k,
+        return json.dumps(selection_json(selections, args.model, selector.scenes, args.threshold_px, selector.top_k,
                                          first.precision, first.refine), indent=1) + "\n"
     n_ok = sum(s.ok for s in selections)
     if args.out:

@@ -8,6 +8,7 @@ Output files: :mod:`sceneloc.localization.output`.
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 import threading
 import time
@@ -29,6 +30,13 @@ from sceneloc.geometry import (
     quat_wxyz_from_matrix,
 )
 from sceneloc.localization import pnp
+from sceneloc.localization.config import (  # noqa: F401 - the defaults live with the options, importable here as before
+    DEFAULT_MIN_INLIER_RATIO,
+    DEFAULT_THRESHOLD_PX,
+    PRECISIONS,
+    REFINEMENTS,
+    LocalizerConfig,
+)
 from sceneloc.localization.keyframes import TRACKING_CONFIDENT_SHARE, confident, refine_pose
 from sceneloc.localization.lens import LENS_MODES, map_cameras
 from sceneloc.localization.pnp import (
@@ -49,16 +57,8 @@ from sceneloc.network.model_file import SceneModel, load_model
 from sceneloc.network.predict import predict_query
 from sceneloc.runtime import one_blas_thread, pick_device
 
-# At 640-pixel image width (the field's usual scale), see threshold_for_width. 20 px measured best among 10-40 px
-# (the network's coordinates are off by a few cm, so 10 px is too strict; docs/method.md, "Figures behind the code").
-DEFAULT_THRESHOLD_PX = 20.0
-# Below 5% of the cells as inliers a pose is what chance gives, not a localization: wrong poses of a poor model
-# stayed under it, right ones of a decent model far above (docs/method.md, "Figures behind the code").
-DEFAULT_MIN_INLIER_RATIO = 0.05
 MIN_SPREAD_SCALES = 0.01  # inlier points spanning less than 1% of the scene radius cannot fix a pose
 IN_MEMORY = "<model in memory>"  # a Localizer's model_path where its model came from memory (from_model)
-PRECISIONS = ("auto", "int8", "fp32")  # of the encoder at query time (Localizer)
-REFINEMENTS = ("auto", "keyframes", "none")  # the last step of a query (Localizer)
 # A pose found from a motion prior (Localizer.localize's prior_cam_from_world) stands only this close to the prior
 # (trust.SceneExtent.prior_max_shift): farther, the prior disagrees with the image and the query falls back to full
 # relocalization. Frames of one camera a second apart move well under this; the keyframe gate (40 px at 640) already
@@ -179,24 +179,18 @@ def _num(x: float) -> float | None:
 class Localizer:
     """Load a model once, then localize images one by one.
 
-    ``threshold_px`` is the RANSAC inlier threshold at 640-pixel image width (scaled to each image).
-    ``precision`` "auto" runs the encoder in int8 on a CPU when the model file has its calibration
-    (:mod:`sceneloc.network.int8`), else in fp32; "int8" requires it; "fp32" never uses it. The chosen one is
-    ``self.precision``. ``refine`` "auto" refines each pose with corner matches against the model's keyframes
-    (:mod:`sceneloc.localization.keyframes`) where it has them; "keyframes" requires them; "none" keeps the network's pose.
-    The chosen one is ``self.refine``. ``lens`` "auto" undistorts a photo from the map's camera (the model
-    file's ``cameras``: same image size, no intrinsics from the caller or the command line) as the training
-    images were undistorted; "map" requires such a camera; "none" takes every photo as a pinhole image
-    (:mod:`sceneloc.localization.lens`). ``trust`` False skips the evidence rules of
-    :mod:`sceneloc.localization.trust` (to study them: benchmarks/bench_trust.py).
+    The options are :class:`~sceneloc.localization.config.LocalizerConfig`'s fields (what each one does: its
+    docstring), given as ``config``, as keywords (``Localizer(path, threshold_px=15.0)``), or both: a keyword
+    replaces the config's value. ``threshold_px`` is the RANSAC inlier threshold at 640-pixel image width (scaled
+    to each image). What "auto" chose is ``self.precision`` ("int8" or "fp32") and ``self.refine`` ("keyframes"
+    or "none"). ``camera``: intrinsics from the command line (a focal length or K, optionally with distortion).
     """
 
-    def __init__(self, model_path: str | Path | SceneModel, device: str = "auto",
-                 threshold_px: float = DEFAULT_THRESHOLD_PX, iterations: int | None = None,
-                 min_inliers: int | None = None, min_inlier_ratio: float = DEFAULT_MIN_INLIER_RATIO,
-                 camera: CameraOption | None = None, precision: str = "auto", refine: str = "auto",
-                 lens: str = "auto", trust: bool = True):
-        self.trust = trust
+    def __init__(self, model_path: str | Path | SceneModel, device: str = "auto", *,
+                 config: LocalizerConfig | None = None, camera: CameraOption | None = None, **options):
+        cfg = dataclasses.replace(config or LocalizerConfig(), **options)  # an unknown keyword: TypeError
+        self.config = cfg
+        self.trust = cfg.trust
         if isinstance(model_path, SceneModel):  # from_model: a model in memory, on its own device
             self.model, self.model_path = model_path, Path(IN_MEMORY)
             self.device = self.model.net.center.device if device == "auto" else pick_device(device)
@@ -206,17 +200,18 @@ class Localizer:
             self.device = pick_device(device)
             self.model_path = Path(model_path)
             self.model = load_model(model_path, self.device)
-        self.precision = _pick_precision(precision, self.model, self.device, self.model_path)
-        self.refine = _pick_refinement(refine, self.model, self.model_path)
-        if lens not in LENS_MODES:
-            raise InputError(f"camera {lens!r}: must be one of {', '.join(LENS_MODES)}")
-        self.lens = lens
+        self.precision = _pick_precision(cfg.precision, self.model, self.device, self.model_path)
+        self.refine = _pick_refinement(cfg.refine, self.model, self.model_path)
+        if cfg.lens not in LENS_MODES:
+            raise InputError(f"camera {cfg.lens!r}: must be one of {', '.join(LENS_MODES)}")
+        self.lens = cfg.lens
         self.map_cameras = map_cameras(self.model.meta)
         self._local = threading.local()  # a keyframe corner detector per thread: a service runs queries in several
-        self.threshold_px = float(threshold_px)
-        self.iterations = iterations or pnp.DEFAULT_ITERATIONS
-        self.min_inliers = pnp.DEFAULT_MIN_INLIERS if min_inliers is None else min_inliers
-        self.min_inlier_ratio = float(min_inlier_ratio)
+        self.threshold_px = float(cfg.threshold_px)
+        # None (the keyword API's default before LocalizerConfig) and 0 keep meaning the default
+        self.iterations = cfg.iterations or pnp.DEFAULT_ITERATIONS
+        self.min_inliers = pnp.DEFAULT_MIN_INLIERS if cfg.min_inliers is None else cfg.min_inliers
+        self.min_inlier_ratio = float(cfg.min_inlier_ratio)
         self.camera = camera or CameraOption()
         self._center = self.model.net.center.detach().cpu().numpy().reshape(3).astype(float)
         self._scale = float(self.model.net.scale)
@@ -224,11 +219,12 @@ class Localizer:
         self._scene_cache: dict = {}
 
     @classmethod
-    def from_model(cls, model: SceneModel, **options) -> Localizer:
+    def from_model(cls, model: SceneModel, device: str = "auto", **options) -> Localizer:
         """A localizer over a model in memory (:func:`~sceneloc.network.model_file.model_in_memory`, or one
-        :func:`~sceneloc.network.model_file.load_model` gave), with the options of ``__init__``: the same state as
-        from its file. ``device`` "auto" keeps the model's; another device than the model's is a ValueError."""
-        return cls(model, **options)
+        :func:`~sceneloc.network.model_file.load_model` gave), with the options of ``__init__`` (``config``,
+        ``camera``, LocalizerConfig's fields as keywords): the same state as from its file. ``device`` "auto" keeps
+        the model's; another device than the model's is a ValueError."""
+        return cls(model, device, **options)
 
     def localize(self, image: str | Path | np.ndarray | DecodedImage, K: np.ndarray | None = None,
                  name: str | None = None, query: Query | None = None,

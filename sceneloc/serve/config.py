@@ -4,7 +4,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from sceneloc.errors import InputError
-from sceneloc.localization.localizer import DEFAULT_THRESHOLD_PX, PRECISIONS, REFINEMENTS
+from sceneloc.localization.config import LocalizerConfig
+from sceneloc.options import same_option
 
 
 def _opt(default, help: str, **kw):
@@ -30,9 +31,12 @@ class ServeConfig:
     max_sessions: int = _opt(1024, "sessions kept; beyond it the least recently used is dropped")
     session_timeout: float = _opt(60.0, "seconds after its last frame that a session expires")
     max_connections: int = _opt(512, "open connections and requests at once; beyond it uvicorn answers 503")
-    precision: str = _opt("auto", "the encoder's arithmetic (as sceneloc localize --precision)", choices=PRECISIONS)
-    refine: str = _opt("auto", "the last step of a query (as sceneloc localize --refine)", choices=REFINEMENTS)
-    threshold: float = _opt(DEFAULT_THRESHOLD_PX, "RANSAC inlier threshold in pixels at 640-pixel width")
+    # the localizer's options again (LocalizerConfig's defaults and choices)
+    precision: str = same_option(LocalizerConfig, "precision", "the encoder's arithmetic (as sceneloc localize "
+                                                               "--precision)")
+    refine: str = same_option(LocalizerConfig, "refine", "the last step of a query (as sceneloc localize --refine)")
+    threshold: float = same_option(LocalizerConfig, "threshold_px", "RANSAC inlier threshold in pixels at 640-pixel "
+                                                                     "width")
     device: str = _opt("auto", "where the networks run", choices=("auto", "cpu", "cuda"))
     access_log: bool = _opt(False, "log every request (uvicorn's access log); off by default: at hundreds of "
                                    "queries a second the log lines cost CPU the queries need",
