@@ -13,6 +13,7 @@ __version__ = "0.1.0"
 _LAZY = {
     "synth_scene": "sceneloc.scenes.synthetic", "load_scene": "sceneloc.scenes.detect",
     "map_images": "sceneloc.mapping.build", "MapResult": "sceneloc.mapping.build",
+    "MapConfig": "sceneloc.mapping.config",
     "load_map": "sceneloc.mapping.map_folder", "MapData": "sceneloc.mapping.map_folder",
     "train": "sceneloc.training.trainer", "TrainConfig": "sceneloc.training.config",
     "TrainResult": "sceneloc.training.trainer",

@@ -3,7 +3,9 @@ from __future__ import annotations
 
 import argparse
 
+from sceneloc.cli.common import add_config_argument, add_config_arguments, config_values
 from sceneloc.mapping.build import map_images
+from sceneloc.mapping.config import MapConfig
 
 
 def _intrinsics_arg(text: str) -> tuple[float, ...]:
@@ -24,38 +26,18 @@ def add_parser(sub) -> None:
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("images", help="folder of images (recursive) or a 7-Scenes-format scene")
     p.add_argument("out", help="output map folder (re-running reuses its database)")
-    p.add_argument("--camera-model", default=None,
-                   help="COLMAP camera model (default SIMPLE_RADIAL; PINHOLE when intrinsics are known)")
+    add_config_argument(p, MapConfig, "camera_model")
     g = p.add_mutually_exclusive_group()
-    g.add_argument("--focal", type=float, default=None, help="focal length prior in pixels (refined)")
-    g.add_argument("--intrinsics", type=_intrinsics_arg, default=None, help="fx,fy,cx,cy in pixels, optionally with OpenCV's distortion coefficients k1,k2,p1,p2[,k3] "
-                        "(camera model OPENCV or FULL_OPENCV; kept fixed)")
-    p.add_argument("--single-camera", dest="single_camera", action="store_true", default=True,
-                   help="all images share one camera")
+    add_config_argument(g, MapConfig, "focal")
+    add_config_argument(g, MapConfig, "intrinsics", type=_intrinsics_arg)
+    # two flags for one field, as before: --single-camera (the default) and --per-image-camera
+    add_config_argument(p, MapConfig, "single_camera", action="store_true")
     p.add_argument("--per-image-camera", dest="single_camera", action="store_false", default=argparse.SUPPRESS,
                    help="one camera per image")
-    p.add_argument("--matcher", default="auto", choices=["auto", "exhaustive", "sequential", "vocabtree", "poses"],
-                   help="auto: exhaustive up to 40 images; above, 'poses' (nearby cameras, needs --poses-from) "
-                        "or sequential with loop detection")
-    p.add_argument("--max-image-size", type=int, default=1600, help="longest side for feature extraction")
-    p.add_argument("--max-features", type=int, default=8192, help="SIFT detections per image at most (COLMAP may add a second orientation to each)")
-    p.add_argument("--first-octave", type=int, default=-1, choices=[-1, 0, 1],
-                   help="SIFT's first octave: -1 (COLMAP's default) upsamples 2x, 0 (hloc's) is about 3x faster")
-    p.add_argument("--mapper", default="incremental", choices=["incremental", "global"])
-    p.add_argument("--align-to", default=None, metavar="SCENE", help="move the map into this scene's frame (robust sim3 on camera centres, rotation from orientations)")
-    p.add_argument("--poses-from", default=None, metavar="SCENE",
-                   help="skip pose estimation: triangulate from this scene's poses and K")
-    p.add_argument("--pose-neighbours", type=int, default=15,
-                   help="with --poses-from: match each image with this many nearby cameras")
-    p.add_argument("--min-registered", type=float, default=0.8, help="fail below this fraction of registered images")
+    add_config_arguments(p, MapConfig, skip=("camera_model", "focal", "intrinsics", "single_camera"))
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
-    r = map_images(args.images, args.out, camera_model=args.camera_model, focal=args.focal, intrinsics=args.intrinsics,
-                   single_camera=args.single_camera, matcher=args.matcher, max_image_size=args.max_image_size,
-                   max_features=args.max_features, first_octave=args.first_octave,
-                   pose_neighbours=args.pose_neighbours,
-                   mapper=args.mapper, align_to=args.align_to, poses_from=args.poses_from,
-                   min_registered=args.min_registered, verbose=getattr(args, "verbose", False))
+    r = map_images(args.images, args.out, **config_values(args, MapConfig), verbose=getattr(args, "verbose", False))
     return 0 if r.registered else 2

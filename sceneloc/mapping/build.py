@@ -6,6 +6,7 @@ Output layout (docs/formats/map_folder.md): ``OUT/database.db`` (COLMAP features
 """
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import os
@@ -21,6 +22,7 @@ import pycolmap
 
 from sceneloc.errors import InputError
 from sceneloc.mapping import sfm
+from sceneloc.mapping.config import FIRST_OCTAVES, MAPPERS, MATCHERS, MapConfig
 from sceneloc.mapping.map_folder import map_document, read_json, write_json
 from sceneloc.scenes.detect import is_scene_folder, load_scene
 
@@ -58,41 +60,41 @@ def known_pose_options(width: int, height: int) -> dict:
     return {"first_octave": 0 if width * height >= 640 * 480 else -1, "pose_neighbours": 8}
 
 
-def map_images(images: str | Path, out: str | Path, *, camera_model: str | None = None, focal: float | None = None,
-               intrinsics: tuple[float, ...] | None = None, single_camera: bool = True,
-               matcher: str = "auto", max_image_size: int = 1600, max_features: int = 8192, first_octave: int = -1,
-               mapper: str = "incremental", align_to: str | Path | None = None, poses_from: str | Path | None = None,
-               pose_neighbours: int = 15, min_registered: float = 0.8, progress: bool = True,
-               verbose: bool = False) -> MapResult:
+def map_images(images: str | Path, out: str | Path, *, config: MapConfig | None = None, progress: bool = True,
+               verbose: bool = False, **options) -> MapResult:
     """Build a map (see module docstring) from a folder of images or a 7-Scenes-format scene's training split.
 
+    The options are :class:`~sceneloc.mapping.config.MapConfig`'s fields (each field's help says what it does), given
+    as ``config``, as keywords (``map_images(images, out, poses_from=scene)``), or both: a keyword replaces the
+    config's value; an unknown keyword is a TypeError.
     ``poses_from`` skips pose estimation: points are triangulated from the scene's poses and K (the map is then
     in the scene's frame and units). ``align_to`` moves an SfM map into a scene's frame (robust sim3).
     ``first_octave``: SIFT's first octave (-1, COLMAP's default, upsamples 2x; 0 is about 3x faster).
     ``pose_neighbours``: with known poses, how many nearby cameras each image is matched with.
     Raises InputError for bad input and for a set where fewer than ``min_registered`` of the images register.
     """
+    c = dataclasses.replace(config or MapConfig(), **options)
     level = pycolmap.logging.minloglevel
     pycolmap.logging.minloglevel = 0 if verbose else 2  # COLMAP's INFO lines would bury the status lines
     try:
-        return _map_images(Path(images), Path(out), camera_model, focal, intrinsics, single_camera, matcher,
-                           max_image_size, max_features, first_octave, mapper, align_to, poses_from, pose_neighbours,
-                           min_registered, progress)
+        return _map_images(Path(images), Path(out), c.camera_model, c.focal, c.intrinsics, c.single_camera, c.matcher,
+                           c.max_image_size, c.max_features, c.first_octave, c.mapper, c.align_to, c.poses_from,
+                           c.pose_neighbours, c.min_registered, progress)
     finally:
         pycolmap.logging.minloglevel = level
 
 
 def _map_images(images, out, camera_model, focal, intrinsics, single_camera, matcher, max_image_size, max_features,
                 first_octave, mapper, align_to, poses_from, pose_neighbours, min_registered, progress) -> MapResult:
-    if matcher not in ("auto", "exhaustive", "sequential", "vocabtree", "poses"):
+    if matcher not in MATCHERS:
         raise InputError(f"--matcher {matcher}: unknown (auto, exhaustive, sequential, vocabtree or poses)")
     if matcher == "poses" and poses_from is None:
         raise InputError("--matcher poses needs --poses-from (it pairs cameras by their known poses)")
-    if mapper not in ("incremental", "global"):
+    if mapper not in MAPPERS:
         raise InputError(f"--mapper {mapper}: unknown (incremental or global)")
     if focal is not None and intrinsics is not None:
         raise InputError("--focal and --intrinsics exclude each other")
-    if first_octave not in (-1, 0, 1):
+    if first_octave not in FIRST_OCTAVES:
         raise InputError(f"--first-octave {first_octave}: must be -1, 0 or 1")
     if pose_neighbours < 1:
         raise InputError(f"--pose-neighbours {pose_neighbours}: must be at least 1")
