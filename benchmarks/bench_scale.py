@@ -95,17 +95,26 @@ def run_measured(cmd: list[str], log: Path) -> tuple[int, float, float]:
     return proc.returncode, time.perf_counter() - t0, usage.ru_maxrss * 1024 / 2**30  # Linux: kilobytes
 
 
-def measure(scene: Path, name: str, out: Path) -> dict:
-    """Both runs on one scene: the metrics per method, and the build's stages, peak RSS and map bytes."""
-    entry: dict = {"methods": {}}
-    for group, methods in (("sceneloc", "sceneloc"), ("sift", "sift")):  # sceneloc brings its network alone
+def measure(scene: Path, name: str, out: Path, reuse: frozenset[str] = frozenset(), sift: bool = True) -> dict:
+    """Both runs on one scene: the metrics per method, and the build's stages, peak RSS and map bytes. A group in
+    ``reuse`` whose report is there from an earlier run (of the same scene) is read, not run again; ``sift``
+    False leaves the baseline out."""
+    entry: dict = {"methods": {}, "reused": []}
+    groups = (("sceneloc", "sceneloc"), ("sift", "sift")) if sift else (("sceneloc", "sceneloc"),)
+    for group, methods in groups:  # sceneloc brings its network alone
         run_out = out / name / group
-        cmd = [sys.executable, "-m", "sceneloc", "benchmark", str(scene), "--methods", methods, "--out", str(run_out),
-               "--quiet"]
-        print(f"bench_scale: {name}: {shlex.join(cmd)}", flush=True)
-        rc, seconds, peak_gb = run_measured(cmd, out / f"{name}_{group}.log")
-        if rc != 0:
-            raise SystemExit(f"bench_scale: {name} {group} failed (exit {rc}); see {out / f'{name}_{group}.log'}")
+        measured_file = out / name / f"{group}_process.json"
+        if group in reuse and (run_out / "report.json").is_file() and measured_file.is_file():
+            seconds, peak_gb = json.loads(measured_file.read_text())
+            entry["reused"].append(group)
+        else:
+            cmd = [sys.executable, "-m", "sceneloc", "benchmark", str(scene), "--methods", methods, "--out",
+                   str(run_out), "--quiet"]
+            print(f"bench_scale: {name}: {shlex.join(cmd)}", flush=True)
+            rc, seconds, peak_gb = run_measured(cmd, out / f"{name}_{group}.log")
+            if rc != 0:
+                raise SystemExit(f"bench_scale: {name} {group} failed (exit {rc}); see {out / f'{name}_{group}.log'}")
+            write_text_atomic(measured_file, json.dumps([seconds, peak_gb]))
         report = json.loads((run_out / "report.json").read_text())
         for method, metrics in next(iter(report["scenes"].values())).items():
             entry["methods"][method] = dict(metrics, peak_rss_gb=round(peak_gb, 3), process_s=round(seconds, 1))
@@ -232,6 +241,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--width", type=int, default=320)
     p.add_argument("--height", type=int, default=240)
     p.add_argument("--docs", type=Path, default=None, help="rewrite the marked section of this file (docs/results.md)")
+    p.add_argument("--sift-max-frames", type=int, default=None,
+                   help="leave the SIFT baseline out of scenes with more training frames (its map is the longest "
+                        "part: about 0.2 s a frame on 2 cores)")
+    p.add_argument("--reuse", default="", help="comma-separated groups (sceneloc, sift) whose earlier reports in "
+                   "OUT are read instead of run again (after a change that touches only the other)")
     p.add_argument("--report", type=Path, nargs="+", default=None, metavar="JSON",
                    help="measure nothing: the table, plots and docs section of these results together (runs of "
                         "other kinds or sizes; the smallest dense scene stands for one room of the wide series)")
@@ -248,7 +262,9 @@ def main(argv: list[str] | None = None) -> int:
             # one room is the default room with its two laps: dense and wide share their smallest scene
             key = "room" if frames == 2 * FRAMES_PER_LAP else folder.name
             if key not in measured:
-                measured[key] = measure(folder, folder.name, args.out)
+                sift = args.sift_max_frames is None or frames <= args.sift_max_frames
+                measured[key] = measure(folder, folder.name, args.out, frozenset(filter(None, args.reuse.split(","))),
+                                        sift)
             entries.append({"kind": kind, "frames": frames, "scene": folder.name, **measured[key]})
             # written after every size: a run stopped later keeps what it measured
             env = environment("cpu")

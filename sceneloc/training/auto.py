@@ -155,7 +155,11 @@ def stop_reason(history: list[Validation], done: float, cap: float) -> str:
             and last.median_t <= CONVERGED_SHARE * last.threshold_t and last.median_r_deg <= CONVERGED_SHARE * RIGHT_R_DEG):
         return (f"converged: all {last.views} held-out views within the thresholds, median {_fmt_t(last)} / "
                 f"{last.median_r_deg:.2f} deg ({last.right_network} with the network alone)")
-    if len(history) >= 2:
+    # a plateau only once the network alone is right on half the views too: on 2,100 views of the default room
+    # the keyframes had 8/8 from the first cycle and the network 0/8 after two, and stopping there left the
+    # network alone at 0% of the test lap where the 600-view room, trained on to 8/8, had 71%
+    # (docs/experiments/2026-12-21_scenes-of-real-size.md)
+    if len(history) >= 2 and last.right_network >= CONVERGED_NETWORK_SHARE * last.views:
         prev = history[-2]
         if (last.right <= prev.right and last.right_network <= prev.right_network
                 and not last.median_t < PLATEAU_GAIN * prev.median_t):

@@ -358,11 +358,15 @@ def run_phase(kind: str, phase: int, net: SceneCoordNet, ctx: PhaseContext, stat
         buf = build_buffer(net.encoder, ts, dev, passes=cfg.buffer_passes, seed=cfg.seed, progress=progress,
                            tilt_deg=cfg.tilt_deg,
                            max_seconds=cfg.buffer_max_share * budget_s if budget_s else None)
+        t_final = time.monotonic()
         if phase == len(state["phases"]) - 1 and on_final_encoder is not None:  # the encoder is final from here on
             on_final_encoder()
-        if state["phase_step"] == 0:  # building the buffer (and calibrating) is part of the budget
-            state["elapsed"] += time.monotonic() - t0
-            state["phase_elapsed"] += time.monotonic() - t0
+        # building the buffer is part of the budget; the keyframes are not: their count grows with the ground a
+        # scene covers, and 181 keyframes of 2,100 views took 12 s of a 45 s head phase, every cycle
+        # (docs/experiments/2026-12-21_scenes-of-real-size.md)
+        if state["phase_step"] == 0:
+            state["elapsed"] += t_final - t0
+            state["phase_elapsed"] += t_final - t0
         # each cell's geometry once, not per step: at 512 cells a step is small enough for that to count
         buf_cells = make_cells(buf.frame, buf.uv, buf.target, buf.depth, ctx.tens, dev)
         for prm in net.encoder.parameters():

@@ -79,7 +79,11 @@ def test_stop_reasons():
     assert stop_reason([v(7, 5, 0.03), v(7, 5, 0.029)], 4.0, 10.0).startswith("plateau")
     assert stop_reason([v(7, 5, 0.03), v(7, 6, 0.029)], 4.0, 10.0) == ""  # the network still improves
     assert stop_reason([v(7, 5, 0.03), v(7, 6, 0.029)], 10.0, 10.0).startswith("cap")
-    assert "inf" in stop_reason([v(0, 0, math.inf), v(0, 0, math.inf)], 2.0, 10.0)
+    # the keyframes right and still, the network alone not yet right on half: no plateau, train on to the cap
+    assert stop_reason([v(8, 0, 0.003), v(8, 0, 0.003)], 3.0, 10.0) == ""
+    assert stop_reason([v(8, 3, 0.003), v(8, 3, 0.003)], 6.0, 10.0) == ""
+    assert stop_reason([v(8, 3, 0.003), v(8, 3, 0.003)], 10.0, 10.0).startswith("cap")
+    assert "inf" in stop_reason([v(0, 0, math.inf), v(0, 0, math.inf)], 10.0, 10.0)
 
 
 def test_threshold_is_metric_or_a_share_of_the_camera_spread():
