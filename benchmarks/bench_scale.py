@@ -139,6 +139,10 @@ def _fmt(v, digits: int = 1) -> str:
     return "-" if v is None or (isinstance(v, float) and not math.isfinite(v)) else f"{v:.{digits}f}"
 
 
+def _cm(t_m) -> str:
+    return "-" if t_m is None or not math.isfinite(t_m) else f"{100 * t_m:.2f} cm"
+
+
 def table(entries: list[dict], header: str) -> str:
     lines = [header, "", "| kind | frames | method | 5cm/5° | median error | build s | peak RSS GB | query ms median "
              "(p90) | map MB |", "|---|---|---|---|---|---|---|---|---|"]
@@ -148,7 +152,7 @@ def table(entries: list[dict], header: str) -> str:
             if m is None:
                 continue
             lines.append(f"| {e['kind']} | {e['frames']} | {method} | {100 * m['acc_5cm_5deg']:.1f}% | "
-                         f"{_fmt(100 * m['median_t_m'], 2)} cm / {_fmt(m['median_r_deg'], 2)}° | "
+                         f"{_cm(m['median_t_m'])} / {_fmt(m['median_r_deg'], 2)}° | "
                          f"{_fmt(m.get('build_s'))} | {_fmt(m['peak_rss_gb'], 2)} | "
                          f"{_fmt(m['query_ms_median'])} ({_fmt(m['query_ms_p90'])}) | {m['map_bytes'] / 1e6:.1f} |")
     lines.append("")
