@@ -284,11 +284,22 @@ def test_benchmark_with_sfm_poses(sift_scene, tmp_path):
     entry = report["scenes"]["room"]["sift"]
     assert report["config"]["poses"] == "sfm" and any("sim3" in n for n in report["notes"])
     map_json = tmp_path / "run" / "work" / "room" / "sfm_map" / "map.json"
-    alignment = json.loads(map_json.read_text())["alignment"]
-    # SfM of few views can still vary from run to run (GLOMAP with threads, see sift_scene). Query errors are
-    # then bounded by the map's own error after the sim3, not by a fixed figure; a missing or wrong alignment
-    # (scale ~0.2, other frame) gives errors of metres either way.
-    map_err_m = alignment["center_error_m"]["median"]
+    doc = json.loads(map_json.read_text())
+    alignment = doc["alignment"]
+    # SfM of few views can still vary from run to run (GLOMAP with threads, see sift_scene), so query errors are
+    # bounded by the map's error after the sim3 — measured here from the map's aligned camera poses against the
+    # scene's ground truth, not taken from what the alignment reports about itself. A missing or wrong alignment
+    # (scale ~0.2, another frame) puts the cameras metres off.
+    from sceneloc.geometry import camera_center
+    from sceneloc.scenes.detect import load_scene
+
+    gt = {f.name: camera_center(f.cam_from_world) for f in load_scene(sift_scene).train}
+    centre_err = [np.linalg.norm(camera_center(np.array(im["cam_from_world"])) - gt[im["name"].split(".")[0]])
+                  for im in doc["images"] if im["registered"] and im["name"].split(".")[0] in gt]
+    assert len(centre_err) >= 10
+    map_err_m = float(np.median(centre_err))
+    assert map_err_m < 0.25, map_err_m  # in the scene's frame and units: the room is 4 m across
+    assert alignment["center_error_m"]["median"] == pytest.approx(map_err_m, rel=0.05, abs=1e-4)
     assert entry["frames"] == 20 and entry["localized"] >= 14, entry
     assert entry["median_t_m"] < 2 * map_err_m + 0.05, (entry, map_err_m)
     if alignment["inliers"] >= 0.9 * alignment["matched_images"]:  # a good map: most queries within 10 cm

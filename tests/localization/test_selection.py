@@ -5,7 +5,6 @@ import json
 import subprocess
 import sys
 
-import numpy as np
 import pytest
 
 import sceneloc
@@ -26,7 +25,9 @@ def rooms(tmp_path_factory):
     models = root / "models"
     for name, seed in (("alpha", 11), ("beta", 12)):
         synth_scene(root / "data" / name, seed=seed, **ROOM)
-        sceneloc.train(root / "data" / name, models / f"{name}.pt", minutes=None, iterations=400, seed=0, **FAST)
+        # 10 keyframes of the 40 training views: the other 30 are views the keyframes do not contain
+        sceneloc.train(root / "data" / name, models / f"{name}.pt", minutes=None, iterations=400, seed=0,
+                       keyframes=10, **FAST)
     synth_scene(root / "unknown", seed=13, **ROOM)
     return root
 
@@ -43,32 +44,32 @@ def test_model_files(tmp_path):
 
 @pytest.mark.slow
 def test_each_image_goes_to_its_scene_and_an_unknown_room_to_none(rooms):
+    from sceneloc.network.model_file import load_model
+
     selector = SceneSelector(rooms / "models", top_k=2, device="cpu")
     assert selector.scenes == ["alpha", "beta"]
-    # training views: this is about choosing the scene; the keyframes (training views) then pin the pose, where
-    # test views would also measure how well a 120-step model generalises
-    right, wrong, picked, frames = 0, 0, 0, 0
+    # training views that are not keyframes: choosing the scene is the point, and the keyframes must then match
+    # views they do not hold; test views would mostly measure how far a 400-step model generalises
+    outcomes = []  # (true scene, picked scene, position error in m or None)
     for name in ("alpha", "beta"):
         scene = load_scene(rooms / "data" / name)
-        for f in scene.train[::5]:
-            frames += 1
+        keyframes = set(load_model(rooms / "models" / f"{name}.pt").keyframes.names)
+        queries = [f for f in scene.train if f.name not in keyframes][::3]
+        assert len(queries) >= 8
+        for f in queries:
             s = selector.localize(f.color_path, query=None, name=f.name)
-            assert [c["scene"] for c in s.candidates] and len(s.candidates) == 2
-            if s.scene is None:
-                continue
-            picked += 1
-            if s.scene == name:
-                right += 1
-                assert pose_error(s.result.cam_from_world, f.cam_from_world)[0] < 0.1
-            else:
-                wrong += 1
-    assert picked >= 0.8 * frames and wrong == 0, (frames, picked, right, wrong)
+            assert len(s.candidates) == 2 and {c["scene"] for c in s.candidates} == {"alpha", "beta"}
+            err = pose_error(s.result.cam_from_world, f.cam_from_world)[0] if s.scene is not None else None
+            outcomes.append((name, s.scene, err))
+    picked = [o for o in outcomes if o[1] is not None]
+    assert len(picked) >= 0.8 * len(outcomes), outcomes
+    assert all(true == got for true, got, _ in picked), outcomes  # never the other room
+    assert all(err < 0.1 for _, _, err in picked), outcomes
     unknown = load_scene(rooms / "unknown")
-    nones = [selector.localize(f.color_path).scene is None for f in unknown.test[::4]]
-    assert np.mean(nones) >= 0.8, nones
-    r = selector.localize(unknown.test[0].color_path)
-    if r.scene is None:
-        assert r.result.status == "failed" and r.result.reason.startswith("no scene")
+    results = [selector.localize(f.color_path) for f in unknown.test[::4]]
+    nones = [r for r in results if r.scene is None]
+    assert len(nones) >= 0.8 * len(results), [r.scene for r in results]
+    assert all(r.result.status == "failed" and r.result.reason.startswith("no scene") for r in nones)
 
 
 @pytest.mark.slow
