@@ -83,7 +83,8 @@ def test_stop_reasons():
     assert stop_reason([v(8, 0, 0.003), v(8, 0, 0.003)], 3.0, 10.0) == ""
     assert stop_reason([v(8, 3, 0.003), v(8, 3, 0.003)], 6.0, 10.0) == ""
     assert stop_reason([v(8, 3, 0.003), v(8, 3, 0.003)], 10.0, 10.0).startswith("cap")
-    assert "inf" in stop_reason([v(0, 0, math.inf), v(0, 0, math.inf)], 10.0, 10.0)
+    assert "inf" in stop_reason([v(4, 4, math.inf), v(4, 4, math.inf)], 4.0, 10.0)  # a plateau without a median
+    assert stop_reason([v(0, 0, math.inf), v(0, 0, math.inf)], 10.0, 10.0).startswith("cap")
 
 
 def test_threshold_is_metric_or_a_share_of_the_camera_spread():
