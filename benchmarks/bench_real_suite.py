@@ -228,12 +228,7 @@ def recall_plot(entries: list[dict]) -> np.ndarray:
 
 def update_docs(doc: Path, table: str) -> None:
     """Replace the marked section of ``doc`` (docs/results.md) by ``table``."""
-    text = doc.read_text()
-    if SECTION_START not in text or SECTION_END not in text:
-        raise InputError(f"{doc}: no {SECTION_START} ... {SECTION_END} section to replace")
-    head, rest = text.split(SECTION_START, 1)
-    _, tail = rest.split(SECTION_END, 1)
-    write_text_atomic(doc, f"{head}{SECTION_START}\n{table}{SECTION_END}{tail}")
+    common.replace_section(doc, SECTION_START, SECTION_END, table)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -206,12 +206,7 @@ def plot(entries: list[dict], kind: str) -> np.ndarray:
 
 
 def update_docs(doc: Path, text: str) -> None:
-    body = doc.read_text()
-    if SECTION_START not in body or SECTION_END not in body:
-        raise SystemExit(f"{doc}: no {SECTION_START} ... {SECTION_END} section to replace")
-    head, rest = body.split(SECTION_START, 1)
-    _, tail = rest.split(SECTION_END, 1)
-    write_text_atomic(doc, f"{head}{SECTION_START}\n{text}{SECTION_END}{tail}")
+    common.replace_section(doc, SECTION_START, SECTION_END, text)
 
 
 def report_only(args) -> int:

@@ -133,3 +133,16 @@ def write_results(path: str | Path, payload: dict, device: str = "cpu", env: dic
               "environment": env if env is not None else environment(device), **payload}
     write_text_atomic(path, json.dumps(json_safe(record), indent=2) + "\n")
     return path
+
+
+def replace_section(doc: Path, start: str, end: str, text: str) -> None:
+    """Replace what lies between the markers ``start`` and ``end`` in ``doc`` (docs/results.md) by ``text``."""
+    from sceneloc.errors import InputError
+    from sceneloc.files import write_text_atomic
+
+    body = Path(doc).read_text()
+    if start not in body or end not in body:
+        raise InputError(f"{doc}: no {start} ... {end} section to replace")
+    head, rest = body.split(start, 1)
+    _, tail = rest.split(end, 1)
+    write_text_atomic(doc, f"{head}{start}\n{text}{end}{tail}")
