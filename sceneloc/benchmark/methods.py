@@ -86,11 +86,17 @@ def run_sceneloc(scene: Scene, train_source: Path, model_path: Path, reuse: bool
         before_queries()
     localizer = Localizer(model_path, device=device, precision=precision, refine=refine)
     run.notes.append(f"queries with the encoder in {localizer.precision}")
-    if localizer.refine == "keyframes":
+    if localizer.refine != "none":
         kf = localizer.model.keyframes
         how = {"depth": "lifted with depth maps", "map+triangulation": "the map's points, else triangulated"}.get(
             kf.lift, "triangulated from the training poses")
-        run.notes.append(f"poses refined with {kf.corner_kind.upper()} matches against the model's keyframes ({how})")
+        if localizer.refine == "keyframes":
+            run.notes.append(f"poses refined with {kf.corner_kind.upper()} matches against the model's keyframes "
+                             f"({how})")
+        else:
+            run.notes.append(f"the network's poses, checked by {kf.corner_kind.upper()} matches against the model's "
+                             f"keyframes ({how}), theirs only where the network found none: training measured the "
+                             f"keyframes as the less precise on this scene")
     else:
         run.notes.append("poses from the network alone (no keyframe refinement)")
 
@@ -109,7 +115,7 @@ def run_sceneloc(scene: Scene, train_source: Path, model_path: Path, reuse: bool
 
     _localize_all(scene, run, queries(localizer), progress)
     runs = [run]
-    if localizer.refine == "keyframes":
+    if localizer.refine != "none":
         alone = MethodRun("sceneloc_network", build_s=run.build_s, map_bytes=run.map_bytes,
                           notes=["the same model's network alone: its RANSAC pose, LM and Cauchy refinement; the "
                                  "keyframes only check it (trust), their time in the query's (map bytes: the whole "

@@ -32,6 +32,8 @@ def run(args) -> int:
               f"(memory budget {r.views['memory_budget_gb']:g} GB, --memory-gb)")
     if r.stop:
         print(f"stopped: {r.stop}")
+    if r.queries:
+        print(f"queries: {r.queries}")
     if r.excluded:
         print(f"left out {len(r.excluded)} training view(s) whose poses disagree with their neighbours': "
               + ", ".join(e["name"] for e in r.excluded))

@@ -20,7 +20,7 @@ DEFAULT_THRESHOLD_PX = 20.0
 # stayed under it, right ones of a decent model far above (docs/method.md, "Figures behind the code").
 DEFAULT_MIN_INLIER_RATIO = 0.05
 PRECISIONS = ("auto", "int8", "fp32")  # of the encoder at query time (Localizer)
-REFINEMENTS = ("auto", "keyframes", "none")  # the last step of a query (Localizer)
+REFINEMENTS = ("auto", "keyframes", "check", "none")  # the last step of a query (Localizer)
 
 
 @dataclass
@@ -29,9 +29,12 @@ class LocalizerConfig:
     intrinsics given on the command line, ``camera``, are its own arguments).
 
     ``precision`` "auto" runs the encoder in int8 on a CPU when the model file has its calibration
-    (:mod:`sceneloc.network.int8`), else in fp32; "int8" requires it; "fp32" never uses it. ``refine`` "auto"
-    refines each pose with corner matches against the model's keyframes (:mod:`sceneloc.localization.keyframes`)
-    where it has them; "keyframes" requires them; "none" keeps the network's pose. ``lens`` "auto" undistorts a
+    (:mod:`sceneloc.network.int8`), else in fp32; "int8" requires it; "fp32" never uses it. ``refine`` "keyframes"
+    refines each pose with corner matches against the model's keyframes (:mod:`sceneloc.localization.keyframes`);
+    "check" keeps the network's pose, which the keyframes check, and takes theirs only where the network finds
+    none; "auto" is "keyframes" or "check" as training measured which is the more precise on the scene
+    (:mod:`sceneloc.training.consistency`), "none" without keyframes; "none" keeps the network's pose (checked by
+    the keyframes where the model has them). ``lens`` "auto" undistorts a
     photo from the map's camera (the model file's ``cameras``: same image size, no intrinsics from the caller or
     the command line) as the training images were undistorted; "map" requires such a camera; "none" takes every
     photo as a pinhole image (:mod:`sceneloc.localization.lens`). ``trust`` False skips the evidence rules of
@@ -48,9 +51,12 @@ class LocalizerConfig:
     precision: str = option("auto", "the encoder's arithmetic: auto = int8 on a CPU when the model has its "
                             "calibration (faster, within about a frame in 300 of fp32's accuracy), else fp32",
                             choices=PRECISIONS)
-    refine: str = option("auto", "auto = refine each pose with corner matches (ORB; SIFT in photo collections) "
-                         "against the model's keyframes where it has them (more precise, and finds poses the network "
-                         "missed), none = the network's pose only", choices=REFINEMENTS)
+    refine: str = option("auto", "keyframes = refine each pose with corner matches (ORB; SIFT in photo "
+                         "collections) against the model's keyframes (more precise where the training poses agree, "
+                         "and finds poses the network missed); check = keep the network's pose, checked by the "
+                         "keyframes, theirs only where the network finds none; auto = whichever of the two training "
+                         "measured as the more precise on the scene (sceneloc info shows it); none = the network's "
+                         "pose only", choices=REFINEMENTS)
     lens: str = option("auto", "the lens of the map the model was trained on: auto = undistort images of the map "
                        "camera's size (without --focal/--intrinsics) as the training images were; map = require "
                        "it; none = take every image as a pinhole image", choices=LENS_MODES, flag="--camera")

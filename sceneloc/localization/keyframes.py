@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from sceneloc.geometry import project
+from sceneloc.geometry import invert_rigid, pose_error, project
 from sceneloc.localization.pnp import PnPResult, solve_pose
 from sceneloc.network.keyframes import RATIO, Keyframes, detect
 
@@ -131,3 +131,30 @@ def refine_pose(kf: Keyframes, gray_hw: np.ndarray, K: np.ndarray, prior_cam_fro
             return r
         reason = f"{reason}; keyframes by descriptor: {r.reason}" if tried else f"keyframes by descriptor: {r.reason}"
     return weak or PnPResult.failed(reason)
+
+
+def leave_one_out_errors(kf: Keyframes, K: np.ndarray, width: int, sample: int = 0) -> np.ndarray:
+    """How well the keyframes agree with each other: (n, 2) errors (distance, radians) of each keyframe's stored
+    cam_from_world against the pose its own corners give when matched, as a query's are, with the points of its
+    ``PRIOR_KEYFRAMES`` nearest other keyframes (inf where that finds no pose). ``K`` and ``width``: the
+    keyframes' camera (their corners are their points projected back through it). ``sample`` > 0: that many
+    evenly spaced keyframes only.
+
+    Keyframe points are as good as the keyframe's pose and depth: where those disagree among themselves (motion
+    capture timed a few ms off a fast-turning camera), a query's keyframe pose inherits the error of whichever
+    keyframe it matched most, while the network averages over every view (docs/experiments/2026-12-21_keyframe-consistency.md).
+    """
+    n = len(kf)
+    idx = np.arange(n) if not sample or sample >= n else np.linspace(0, n - 1, sample).round().astype(int)
+    out = np.full((len(idx), 2), np.inf)
+    for row, i in enumerate(idx):
+        cam_from_world = invert_rigid(kf.world_from_cam[i])
+        des, xyz = kf.features(int(i))
+        uv, z = project(K, cam_from_world, xyz.astype(np.float64))
+        keep = z > 0
+        others = [j for j in kf.nearest(cam_from_world, PRIOR_KEYFRAMES + 1) if j != i][:PRIOR_KEYFRAMES]
+        quv, pxyz = _matches(kf, others, uv[keep], des[keep], K, cam_from_world, GATE_PX * width / 640.0)
+        r = _solve(quv, pxyz, K, width, 200, MIN_INLIERS)
+        if r.ok:
+            out[row] = pose_error(r.cam_from_world, cam_from_world)
+    return out

@@ -182,8 +182,8 @@ class Localizer:
     The options are :class:`~sceneloc.localization.config.LocalizerConfig`'s fields (what each one does: its
     docstring), given as ``config``, as keywords (``Localizer(path, threshold_px=15.0)``), or both: a keyword
     replaces the config's value. ``threshold_px`` is the RANSAC inlier threshold at 640-pixel image width (scaled
-    to each image). What "auto" chose is ``self.precision`` ("int8" or "fp32") and ``self.refine`` ("keyframes"
-    or "none"). ``camera``: intrinsics from the command line (a focal length or K, optionally with distortion).
+    to each image). What "auto" chose is ``self.precision`` ("int8" or "fp32") and ``self.refine`` ("keyframes",
+    "check" or "none"). ``camera``: intrinsics from the command line (a focal length or K, optionally with distortion).
     """
 
     def __init__(self, model_path: str | Path | SceneModel, device: str = "auto", *,
@@ -290,9 +290,11 @@ class Localizer:
                 tracked = kr
         t1 = time.perf_counter()
         check = not use_kf and self.trust and self.model.keyframes is not None
+        stand_in = self.refine == "check"  # the keyframes' pose where the network finds none
         # the network runs on the prior's path too: its cells are the evidence independent of the prior and of the
         # keyframes the prior picked, so that a drifting session cannot confirm itself (the same verdict as below)
-        xyz, uv, gem_c = predict_query(self.model, rgb, K, int8=self.precision == "int8", descriptor=use_kf or check)
+        xyz, uv, gem_c = predict_query(self.model, rgb, K, int8=self.precision == "int8",
+                                       descriptor=use_kf or check or stand_in)
         t2 = time.perf_counter()
         if tracked is not None:
             agreement, why = self._verdict(tracked.cam_from_world, uv, xyz, K, thr, "keyframes", 0, len(uv), True)
@@ -349,12 +351,14 @@ class Localizer:
             if not self._refine_with_keyframes(res, rgb, gem_c, polish_network_pose, gray, corners) and res.ok:
                 polish_network_pose()  # the network's pose stands
             res.time_ms_keyframes += t_tracking  # the keyframes near the prior were matched too
+        elif stand_in and not res.ok:
+            self._refine_with_keyframes(res, rgb, gem_c, lambda: None)  # by descriptor: there is no network pose
         verdict = None  # --refine none on a model with keyframes: theirs on the network's pose (None: they found none)
-        if res.ok and check:
+        if res.ok and check and res.refinement != "keyframes":
             verdict = self._check_network_pose(res, rgb, gem_c)
         if res.ok:
             res.network_agreement, why = self._verdict(res.cam_from_world, uv, xyz, K, thr, res.refinement, res.inliers,
-                                                       res.points, use_kf or check, verdict)
+                                                       res.points, use_kf or check or stand_in, verdict)
             if why:
                 res.status, res.reason, res.cam_from_world = "failed", why, None
         res.time_ms = 1000 * (time.perf_counter() - t0)
@@ -471,13 +475,20 @@ def _pick_precision(precision: str, model, device, path: Path) -> str:
 
 
 def _pick_refinement(refine: str, model, path: Path) -> str:
-    """"keyframes" or "none" for a Localizer (see its docstring); InputError when keyframes cannot be had."""
+    """"keyframes", "check" or "none" for a Localizer (LocalizerConfig's docstring); InputError when keyframes
+    cannot be had."""
     if refine not in REFINEMENTS:
         raise InputError(f"refine {refine!r}: must be one of {', '.join(REFINEMENTS)}")
-    if refine == "keyframes" and model.keyframes is None:
-        raise InputError(f"{path}: --refine keyframes: the model file has no keyframes (trained without depth maps, "
+    if refine in ("keyframes", "check") and model.keyframes is None:
+        raise InputError(f"{path}: --refine {refine}: the model file has no keyframes (trained without depth maps, "
                          f"with --keyframes 0, or by an older sceneloc); use --refine none")
-    return "keyframes" if refine != "none" and model.keyframes is not None else "none"
+    if refine == "none" or model.keyframes is None:
+        return "none"
+    if refine == "auto":
+        # training's measurement (sceneloc.training.consistency); files from before it have none: keyframes
+        consistency = (model.meta.get("keyframes") or {}).get("consistency") or {}
+        return "check" if consistency.get("refine") is False else "keyframes"
+    return refine
 
 
 # --- output ----------------------------------------------------------------------------------------

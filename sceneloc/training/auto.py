@@ -146,8 +146,13 @@ def validate(model: SceneModel, views, device: str, minutes: float, thr_t: float
                       float(np.median(e[:, 1])), thr_t, metric)
 
 
-def stop_reason(history: list[Validation], done: float, cap: float) -> str:
-    """Why to stop after the last cycle of ``history`` ("" to go on); ``done``: minutes trained, ``cap``: the most."""
+def stop_reason(history: list[Validation], done: float, cap: float, noise_t: float = 0.0) -> str:
+    """Why to stop after the last cycle of ``history`` ("" to go on); ``done``: minutes trained, ``cap``: the most.
+
+    ``noise_t``: how far the training poses themselves disagree (the keyframes' median, training.consistency); a
+    median that fell by less than that did not improve. On tum_fr1_rpy (keyframes 1.4 cm apart) held-out medians of
+    2.9, 2.2, 1.5 and 2.5 cm over four cycles kept passing the 20% test, to the 10-minute cap, while the network
+    alone had 8 of 8 views right throughout (docs/experiments/2026-12-21_keyframe-consistency.md)."""
     last = history[-1]
     # right = ok and within the thresholds, and a keyframe pose is ok only where the network's cells agree with it
     # (sceneloc/localization/trust.py): a barely trained network does not pass as converged behind its keyframes
@@ -162,7 +167,7 @@ def stop_reason(history: list[Validation], done: float, cap: float) -> str:
     if len(history) >= 2 and last.right_network >= CONVERGED_NETWORK_SHARE * last.views:
         prev = history[-2]
         if (last.right <= prev.right and last.right_network <= prev.right_network
-                and not last.median_t < PLATEAU_GAIN * prev.median_t):
+                and not (last.median_t < PLATEAU_GAIN * prev.median_t and prev.median_t - last.median_t > noise_t)):
             return (f"plateau: {last.right}/{last.views} held-out views right ({last.right_network} with the network "
                     f"alone), median {_fmt_t(last)}, after {prev.right} ({prev.right_network}) and {_fmt_t(prev)} "
                     f"with half the training")

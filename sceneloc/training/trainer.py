@@ -33,6 +33,7 @@ from sceneloc.network.keyframes import Keyframes
 from sceneloc.network.model import OUTPUT_STRIDE, SceneCoordNet, arch_kwargs, encoder_arch, fuse_conv_bn, normalise_gray
 from sceneloc.network.model_file import model_in_memory, save_model
 from sceneloc.runtime import autocast, cpu_has_fast_bf16, numpy_without_hugepages, pick_device
+from sceneloc.localization.trust import SceneExtent
 from sceneloc.training.auto import (
     Validation,
     cycle_minutes,
@@ -46,6 +47,7 @@ from sceneloc.training.auto import (
 from sceneloc.training.batches import make_batch
 from sceneloc.training.buffer import build_buffer, head_flat
 from sceneloc.training.config import TrainConfig, fill_speed_defaults
+from sceneloc.training.consistency import Consistency, keyframe_errors, measure
 from sceneloc.training.keyframes import build_keyframes, training_views
 from sceneloc.training.memory import budget_bytes
 from sceneloc.training.objective import PhaseContext, make_cells, phase_context, scene_loss
@@ -72,6 +74,7 @@ class TrainResult:
     held_out: list[str] = dataclasses.field(default_factory=list)  # --minutes auto: views held out to validate
     # training views in the scene, loaded (fewer where they did not fit the memory budget), the budget in GB
     views: dict = dataclasses.field(default_factory=dict)
+    queries: str = ""  # what the keyframes do at query time and why (training.consistency), "" without keyframes
 
 
 def _scene_normalisation(ts: TrainingSet) -> tuple[np.ndarray, float]:
@@ -233,6 +236,7 @@ def _train(scene, model_path, minutes, iterations, supervision, device, resume, 
     ctx = phase_context(ts, cfg, dev)
     recent: dict = {"loss": [], "inl": []}
     keyframes, keyframe_s, encoder_final = None, 0.0, False
+    consistency, kf_errors = None, {}  # kf_errors: the keyframes' own disagreement, by their names (one per set)
     history = [Validation(**v) for v in state.get("validation", [])]
     stop = ""
 
@@ -275,10 +279,13 @@ def _train(scene, model_path, minutes, iterations, supervision, device, resume, 
                      history, "", extent, stretches)
         # the model as its file would hold it, in memory: an interrupted run leaves no side file behind
         trial = model_in_memory(net.eval(), meta, keyframes, dev, cfg.encoder_file)
+        consistency = _consistency(trial, keyframes, ts, dev, kf_errors, progress)
         history.append(validate(trial, held_out_views, str(dev), done, thr_t, metric))
         state["validation"] = [dataclasses.asdict(v) for v in history]
         v = history[-1]
-        stop = stop_reason(history, done, cfg.max_minutes)
+        # held-out poses are checked against ground truth no better than the keyframes' poses agree with each other
+        stop = stop_reason(history, done, cfg.max_minutes,
+                           noise_t=consistency.keyframes_median_t if consistency else 0.0)
         _say(progress, f"train: after {done:g} min, {v.right}/{v.views} held-out views right with keyframes, "
                        f"{v.right_network}/{v.views} with the network alone" + (f"; stop ({stop})" if stop else ""))
         if stop:
@@ -292,9 +299,13 @@ def _train(scene, model_path, minutes, iterations, supervision, device, resume, 
     if not encoder_final:  # no head phase ran last (head_fraction 0)
         keyframes, keyframe_s = _build_keyframes(scene, net, ts, cfg, progress, left_out, view_distance)
     if keyframes is not None:
+        if consistency is None or not auto:  # --minutes auto measured it on the last cycle's model, this one
+            consistency = _consistency(model_in_memory(net.eval(), meta, keyframes, dev, cfg.encoder_file), keyframes,
+                                       ts, dev, kf_errors, progress)
         meta["keyframes"] = {"count": len(keyframes), "points": int(keyframes.offsets[-1]),
                              "seconds": keyframe_s, "lift": keyframes.lift, "corner_kind": keyframes.corner_kind,
-                             "cover_share": keyframes.cover_share, "bytes": keyframes.nbytes()}
+                             "cover_share": keyframes.cover_share, "bytes": keyframes.nbytes(),
+                             "consistency": consistency.to_meta() if consistency else None}
     timings.update(train=round(state["elapsed"], 1), keyframes=keyframe_s)
     meta["training"].update(views=views, timings_s=timings)
     nbytes = save_model(model_path, net.eval(), meta, keyframes=keyframes)
@@ -302,7 +313,8 @@ def _train(scene, model_path, minutes, iterations, supervision, device, resume, 
     return TrainResult(model_path=model_path, iterations=state["step"], seconds=state["elapsed"],
                        final_loss=float(np.mean(recent["loss"])), inlier_fraction=float(np.mean(recent["inl"])),
                        bytes=nbytes, supervision=ts.supervision, phase_steps=list(state["phase_steps"]), stop=stop,
-                       excluded=view_check.excluded if view_check else [], held_out=held_out, views=views)
+                       excluded=view_check.excluded if view_check else [], held_out=held_out, views=views,
+                       queries=consistency.summary(SceneExtent.from_meta(meta, scale).length) if consistency else "")
 
 
 def _meta(cfg: TrainConfig, arch: dict, scene, ts: TrainingSet, center, scale: float, warmup: float, state: dict,
@@ -451,6 +463,24 @@ def _build_keyframes(scene, net: SceneCoordNet, ts: TrainingSet, cfg: TrainConfi
         scene, fuse_conv_bn(net.encoder).eval(), ts.reference_K(), cfg.keyframes, progress,
         use_depth=ts.supervision == "depth", exclude=exclude, view_distance=view_distance)
     return keyframes, round(time.monotonic() - t0, 1)
+
+
+def _consistency(model, keyframes: Keyframes | None, ts: TrainingSet, dev, cache: dict,
+                 progress: bool) -> Consistency | None:
+    """Whether ``keyframes`` may replace ``model``'s network poses (:mod:`sceneloc.training.consistency`), written
+    into ``model.meta`` for the queries that validate it; ``cache`` keeps the keyframes' own errors by their names."""
+    if keyframes is None:
+        return None
+    names = tuple(keyframes.names)
+    if names not in cache:
+        cache.clear()
+        cache[names] = keyframe_errors(keyframes, ts.reference_K(), ts.images[0].shape[1])
+    row = {n: i for i, n in enumerate(ts.names)}
+    views = {n: (ts.images[row[n]], ts.Ks[row[n]]) for n in names if n in row}
+    c = measure(model, keyframes, views, str(dev), cache[names])
+    model.meta.setdefault("keyframes", {})["consistency"] = c.to_meta()
+    _say(progress, f"train: {c.summary(SceneExtent.from_meta(model.meta, float(model.net.scale)).length)}")
+    return c
 
 
 def _int8_record(encoder: torch.nn.Module, ts: TrainingSet) -> dict | None:

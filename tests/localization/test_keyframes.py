@@ -336,3 +336,36 @@ def test_training_without_depth_supervision_triangulates(kf_scene, tmp_path):
     assert payload["meta"]["keyframes"]["lift"] == "triangulation" and 2 <= payload["meta"]["keyframes"]["count"] <= 10
     assert load_model(model).keyframes.lift == "triangulation"
     assert sceneloc.Localizer(model, device="cpu").refine == "keyframes"
+
+
+def test_leave_one_out_finds_the_keyframe_whose_pose_is_off(kf_scene, keyframes):
+    """Keyframes of exact poses agree with each other to millimetres; one whose stored pose is moved (its points
+    with it, as a keyframe with a mistimed motion-capture pose has them) disagrees with its neighbours by about
+    that much, and so do neighbours that matched it."""
+    import dataclasses
+
+    from sceneloc.localization.keyframes import leave_one_out_errors
+
+    scene = load_scene(kf_scene)
+    exact = leave_one_out_errors(keyframes, scene.K, scene.width)
+    ok = np.isfinite(exact[:, 0])
+    assert ok.sum() >= 15, exact
+    assert np.median(exact[ok, 0]) < 0.005 and np.degrees(np.median(exact[ok, 1])) < 0.3, exact[ok]
+
+    bad = 10
+    world_from_cam = keyframes.world_from_cam.copy()
+    cam_from_world = invert_rigid(world_from_cam[bad])
+    moved = _perturbed(cam_from_world, 0.0, 3.0)  # the stored pose turned 3 degrees about the camera
+    world_from_cam[bad] = invert_rigid(moved)
+    xyz = keyframes.xyz.copy()
+    a, b = keyframes.offsets[bad], keyframes.offsets[bad + 1]
+    # the points lifted with the wrong pose: the same camera-frame points, put in the world by the moved pose
+    cam_pts = (cam_from_world[:3, :3] @ xyz[a:b].T.astype(np.float64)).T + cam_from_world[:3, 3]
+    xyz[a:b] = ((world_from_cam[bad][:3, :3] @ cam_pts.T).T + world_from_cam[bad][:3, 3]).astype(np.float32)
+    off = dataclasses.replace(keyframes, world_from_cam=world_from_cam, xyz=xyz)
+    errors = leave_one_out_errors(off, scene.K, scene.width)
+    assert np.isfinite(errors[bad, 0]) and 2.0 < np.degrees(errors[bad, 1]) < 4.0, errors[bad]
+    others = [i for i in range(len(off)) if i != bad and np.isfinite(errors[i, 1])]
+    assert np.median(np.degrees(errors[others, 1])) < 0.3  # the rest still agree with each other
+    sampled = leave_one_out_errors(off, scene.K, scene.width, sample=5)
+    assert sampled.shape == (5, 2)
