@@ -85,6 +85,10 @@ def test_stop_reasons():
     assert stop_reason([v(8, 3, 0.003), v(8, 3, 0.003)], 10.0, 10.0).startswith("cap")
     assert "inf" in stop_reason([v(4, 4, math.inf), v(4, 4, math.inf)], 4.0, 10.0)  # a plateau without a median
     assert stop_reason([v(0, 0, math.inf), v(0, 0, math.inf)], 10.0, 10.0).startswith("cap")
+    # tum_fr1_rpy's medians: 2.9 -> 2.2 cm is 24% better but within the 1.4 cm its training poses disagree by
+    assert stop_reason([v(8, 8, 0.029), v(8, 8, 0.022)], 3.0, 10.0) == ""
+    assert stop_reason([v(8, 8, 0.029), v(8, 8, 0.022)], 3.0, 10.0, noise_t=0.014).startswith("plateau")
+    assert stop_reason([v(8, 8, 0.039), v(8, 8, 0.022)], 3.0, 10.0, noise_t=0.014) == ""  # beyond the noise
 
 
 def test_threshold_is_metric_or_a_share_of_the_camera_spread():
