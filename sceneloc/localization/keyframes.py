@@ -14,7 +14,7 @@ from __future__ import annotations
 import numpy as np
 
 from sceneloc.geometry import invert_rigid, pose_error, project
-from sceneloc.localization.pnp import PnPResult, solve_pose
+from sceneloc.localization.pnp import ROBUST_SCALE, PnPResult, solve_pose
 from sceneloc.network.keyframes import RATIO, Keyframes, detect
 
 PRIOR_KEYFRAMES = 3  # keyframes matched when the network gave a pose
@@ -76,14 +76,15 @@ def _matches(kf: Keyframes, ids, uv_n2: np.ndarray, des: np.ndarray, K: np.ndarr
     return uv_n2[q].reshape(-1, 2), np.asarray(p, np.float64).reshape(-1, 3)
 
 
-def _solve(uv, xyz, K, width, iterations, min_inliers):
+def _solve(uv, xyz, K, width, iterations, min_inliers, precise: bool = True):
     # OpenCV's USAC (P3P samples, MSAC), LM, then pycolmap's Cauchy polish (as for the network's cells): the polish
     # made the keyframe poses more precise for a few ms; USAC rather than EPnP RANSAC, since 3-point samples need
     # far fewer iterations where few matches agree (docs/method.md, "Figures behind the code")
     # a pose that fewer than RETRIEVAL_MIN_SHARE of the matches agree with fails, near the prior or not
 
+    # not precise: RANSAC's pose as it is, for a check that compares it within centimetres (7 ms of 12 saved)
     r = solve_pose(uv, xyz, K, threshold_px=THRESHOLD_PX * width / 640.0, iterations=iterations,
-                   min_inliers=min_inliers, flags=None)
+                   min_inliers=min_inliers, flags=None, robust_scale=ROBUST_SCALE if precise else 0.0)
     if r.ok and r.num_inliers < RETRIEVAL_MIN_SHARE * len(uv):
         r.ok, r.reason = False, f"only {r.num_inliers} of {len(uv)} matches agree"
     return r
@@ -91,7 +92,7 @@ def _solve(uv, xyz, K, width, iterations, min_inliers):
 
 def refine_pose(kf: Keyframes, gray_hw: np.ndarray, K: np.ndarray, prior_cam_from_world: np.ndarray | None = None,
                 gem_c: np.ndarray | None = None, detector=None, min_inliers: int = MIN_INLIERS,
-                corners: tuple[np.ndarray, np.ndarray] | None = None) -> PnPResult:
+                corners: tuple[np.ndarray, np.ndarray] | None = None, precise: bool = True) -> PnPResult:
     """A query's cam_from_world from corner matches with keyframes, or ``ok=False`` with the reason.
 
     With ``prior_cam_from_world`` (the network's pose) the keyframes nearest it are matched and only matches
@@ -101,6 +102,7 @@ def refine_pose(kf: Keyframes, gray_hw: np.ndarray, K: np.ndarray, prior_cam_fro
     and one with fewer than ``RETRIEVAL_MIN_SHARE`` never.
     ``gray_hw`` is the query at the size ``K`` describes; ``corners`` its :func:`detect` output (with the
     keyframes' ``Keyframes.detector``) where that is already at hand; ``detector`` defaults to that one.
+    ``precise`` False skips the LM and Cauchy steps after RANSAC: for a pose that only checks another.
     """
     w = gray_hw.shape[1]
     uv, des = detect(gray_hw, detector or kf.detector()) if corners is None else corners
@@ -113,7 +115,7 @@ def refine_pose(kf: Keyframes, gray_hw: np.ndarray, K: np.ndarray, prior_cam_fro
         ids = kf.nearest(prior_cam_from_world, PRIOR_KEYFRAMES)
         tried = set(ids.tolist())
         quv, xyz = _matches(kf, ids, uv, des, K, prior_cam_from_world, GATE_PX * w / 640.0)
-        r = _solve(quv, xyz, K, w, 200, min_inliers)
+        r = _solve(quv, xyz, K, w, 200, min_inliers, precise)
         if r.ok:
             r.keyframes, r.mode = sorted(tried), "prior"
             weak = r
@@ -125,7 +127,7 @@ def refine_pose(kf: Keyframes, gray_hw: np.ndarray, K: np.ndarray, prior_cam_fro
         ids = [i for i in kf.most_similar(gem_c, RETRIEVAL_KEYFRAMES + len(tried)) if int(i) not in tried]
         ids = ids[:RETRIEVAL_KEYFRAMES]
         quv, xyz = _matches(kf, ids, uv, des)
-        r = _solve(quv, xyz, K, w, 2000, min_inliers)
+        r = _solve(quv, xyz, K, w, 2000, min_inliers, precise)
         if r.ok and (weak is None or r.num_inliers > weak.num_inliers):
             r.keyframes, r.mode = sorted(map(int, ids)), "retrieval"
             return r

@@ -279,24 +279,27 @@ class Localizer:
         gray = corners = None
         t_tracking = 0.0
         tracked = None  # the keyframes' pose near the prior, before the verdict
-        if prior is not None and use_kf:
+        stand_in = self.refine == "check"  # the keyframes' pose where the network finds none
+        # "check": the keyframes near the prior are the independent check of the network's pose from the prior, in
+        # place of matching them again near that pose (on tum_fr1_rpy a session otherwise saved only RANSAC:
+        # 69.9 against 73.1 ms a frame; docs/experiments/2026-12-21_keyframe-consistency.md)
+        if prior is not None and (use_kf or (stand_in and self.trust)):
             t = time.perf_counter()
             gray, corners = self._keyframe_corners(rgb)
             # no descriptor: where the keyframes near the prior fail, full relocalization does the retrieval
-            kr = refine_pose(self.model.keyframes, gray, K, prior, None, corners=corners)
+            kr = refine_pose(self.model.keyframes, gray, K, prior, None, corners=corners, precise=use_kf)
             t_tracking = 1000 * (time.perf_counter() - t)
             if (confident(kr, TRACKING_CONFIDENT_SHARE) and not self._too_far(kr.cam_from_world)
                     and self._near_prior(kr.cam_from_world, prior)):
                 tracked = kr
         t1 = time.perf_counter()
         check = not use_kf and self.trust and self.model.keyframes is not None
-        stand_in = self.refine == "check"  # the keyframes' pose where the network finds none
         # the network runs on the prior's path too: its cells are the evidence independent of the prior and of the
         # keyframes the prior picked, so that a drifting session cannot confirm itself (the same verdict as below)
         xyz, uv, gem_c = predict_query(self.model, rgb, K, int8=self.precision == "int8",
                                        descriptor=use_kf or check or stand_in)
         t2 = time.perf_counter()
-        if tracked is not None:
+        if tracked is not None and use_kf:
             agreement, why = self._verdict(tracked.cam_from_world, uv, xyz, K, thr, "keyframes", 0, len(uv), True)
             if not why:
                 return LocalizationResult(name, "ok", "", tracked.cam_from_world, w, h, K, source, points=len(uv),
@@ -313,7 +316,13 @@ class Localizer:
                                          r.num_points, r.median_reprojection_error_px, thr,
                                          time_ms_network=1000 * (t2 - t1), time_ms_ransac=1000 * (t3 - t2),
                                          prior_used=True)
-                verdict = self._check_network_pose(res, rgb, gem_c) if check else None
+                verdict = None
+                if check and tracked is not None:
+                    verdict = disagrees(res.cam_from_world, tracked.cam_from_world, self._extent)
+                    res.keyframe_mode, res.keyframe_inliers = tracked.mode, tracked.num_inliers
+                    res.time_ms_keyframes = t_tracking
+                elif check:
+                    verdict = self._check_network_pose(res, rgb, gem_c)
                 res.network_agreement, why = self._verdict(res.cam_from_world, uv, xyz, K, thr, "", res.inliers,
                                                            res.points, check, verdict)
                 if not why:
@@ -388,11 +397,12 @@ class Localizer:
         keyframes do not confirm a pose of the default path)."""
         t = time.perf_counter()
         gray, corners = self._keyframe_corners(rgb)
-        kr = refine_pose(self.model.keyframes, gray, res.K, res.cam_from_world, None, corners=corners)
+        # their pose is compared within centimetres, not output: RANSAC's as it is
+        kr = refine_pose(self.model.keyframes, gray, res.K, res.cam_from_world, None, corners=corners, precise=False)
         if not confident(kr) and gem_c is not None:
             # by descriptor among all keyframes: refine_pose's own retrieval skips those tried near the prior, and
             # near a wrong pose those can be the most similar ones
-            again = refine_pose(self.model.keyframes, gray, res.K, None, gem_c, corners=corners)
+            again = refine_pose(self.model.keyframes, gray, res.K, None, gem_c, corners=corners, precise=False)
             if again.ok and (not kr.ok or again.num_inliers > kr.num_inliers):
                 kr = again
         res.time_ms_keyframes = 1000 * (time.perf_counter() - t)
