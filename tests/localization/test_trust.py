@@ -78,3 +78,46 @@ def test_a_pose_no_better_supported_than_its_half_turn_twin_is_ambiguous():
     rolled = int(np.sum(reprojection_errors(uv, twin, K, trust.ROLL_HALF_TURN @ pose) < 10))
     assert clean == 200 and rolled == 200
     assert trust.ambiguous(clean, rolled).startswith("unconfirmed: the same camera rolled 180 deg")
+
+
+def test_no_path_lets_a_pose_through_that_its_half_turn_twin_explains_as_well(kf_scene, kf_model, monkeypatch):
+    """A near-symmetric scene end to end: the network's cells (replaced by exact ones) support the true pose and,
+    every other cell, the same camera rolled 180 degrees. Single images, a session's prior and every refinement
+    must refuse the pose; with all cells on the true pose the same paths give it ok (so the refusal is the
+    twin's doing). The keyframes are kf_model's real ones, so they find the true pose by themselves."""
+    from sceneloc.geometry import invert_rigid, pose_error
+    from sceneloc.localization import localizer as localizer_mod
+    from sceneloc.localization.localizer import Localizer
+    from sceneloc.scenes.sevenscenes import load_scene
+
+    scene = load_scene(kf_scene)
+    frame = scene.test[5]
+    rgb, depth = scene.load_color(frame), scene.load_depth(frame)
+    real = localizer_mod.predict_query
+    twin_share = {"every": 0}
+
+    def cells(model, image, K, int8=False, descriptor=True):
+        _, uv, gem_c = real(model, image, K, int8=int8, descriptor=descriptor)
+        rays = np.c_[uv, np.ones(len(uv))] @ np.linalg.inv(K).T
+        d = depth[np.clip(uv[:, 1].astype(int), 0, depth.shape[0] - 1), np.clip(uv[:, 0].astype(int), 0, depth.shape[1] - 1)]
+        d = np.where(d > 0, d, 2.0)[:, None]
+        xyz = (rays * d) @ invert_rigid(frame.cam_from_world)[:3, :3].T + invert_rigid(frame.cam_from_world)[:3, 3]
+        if twin_share["every"]:
+            rolled = trust.ROLL_HALF_TURN @ frame.cam_from_world  # the rolled camera sees these along the same rays
+            twin = (rays * d) @ invert_rigid(rolled)[:3, :3].T + invert_rigid(rolled)[:3, 3]
+            xyz[::twin_share["every"]] = twin[::twin_share["every"]]
+        return xyz, uv, gem_c
+
+    monkeypatch.setattr(localizer_mod, "predict_query", cells)
+    paths = [(refine, prior) for refine in ("keyframes", "check", "none") for prior in (None, frame.cam_from_world)]
+    for every in (0, 2):
+        twin_share["every"] = every
+        for refine, prior in paths:
+            r = Localizer(kf_model, "cpu", refine=refine).localize(rgb, K=scene.K, prior_cam_from_world=prior)
+            where = (every, refine, prior is not None, r.reason)
+            if every:
+                assert not r.ok and "rolled 180" in r.reason, where
+            else:
+                assert r.ok, where
+                dt, dr = pose_error(r.cam_from_world, frame.cam_from_world)
+                assert dt < 0.01 and np.degrees(dr) < 0.5, where
