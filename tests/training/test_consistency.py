@@ -73,15 +73,17 @@ def test_trained_model_records_it_and_check_keeps_the_network_pose(kf_scene, tra
     assert c["keyframes_p90_t"] < 0.01 and c["keyframes_p90_t"] < c["network_p90_t"], c
     assert Localizer(trained_kf_model, "cpu").refine == "keyframes"
     scene = load_scene(kf_scene)
-    check = Localizer(trained_kf_model, "cpu", refine="check")
-    alone = Localizer(trained_kf_model, "cpu", refine="none")
+    # without the trust rules: this briefly trained network's own poses are centimetres off, which the keyframes'
+    # check would refuse, and the comparison is of the poses themselves
+    check = Localizer(trained_kf_model, "cpu", refine="check", trust=False)
+    alone = Localizer(trained_kf_model, "cpu", refine="none", trust=False)
     compared = 0
-    for f in scene.test[::2]:
+    for f in scene.train:  # the views it trained on (on the test lap this network alone finds few poses)
         a, b = check.localize(scene.load_color(f), K=scene.K), alone.localize(scene.load_color(f), K=scene.K)
         assert a.ok == b.ok or a.refinement == "keyframes", (f.name, a.reason, b.reason)
         if a.ok and b.ok:
             dt, dr = pose_error(a.cam_from_world, b.cam_from_world)
             assert dt < 1e-6 and math.degrees(dr) < 1e-4
             compared += 1
-    assert compared >= 5
+    assert compared >= 5, compared
     load_model(trained_kf_model)  # the file with its new record still loads
