@@ -54,6 +54,8 @@ def test_each_image_goes_to_its_scene_and_an_unknown_room_to_none(rooms):
         for f in queries:
             s = selector.localize(f.color_path, query=None, name=f.name)
             assert len(s.candidates) == 2 and {c["scene"] for c in s.candidates} == {"alpha", "beta"}
+            if s.scene is not None:  # a picked scene carries its verified pose
+                assert s.result.ok and s.result.cam_from_world is not None, (f.name, s.scene, s.result.reason)
             err = pose_error(s.result.cam_from_world, f.cam_from_world)[0] if s.scene is not None else None
             outcomes.append((name, s.scene, err))
     picked = [o for o in outcomes if o[1] is not None]
@@ -94,3 +96,36 @@ def test_scenes_are_ranked_by_the_same_evidence():
     net = LocalizationResult("q", "ok", inliers=400, points=1200, network_agreement=400)
     assert _score(net) > _score(kf)
     assert _score(LocalizationResult("q", "failed")) == 0.0
+
+
+def test_the_best_supported_verified_pose_wins_and_none_without_one():
+    """Among the top-ranked scenes the one whose verified pose the largest share of its network cells agree with
+    is picked, whatever the descriptor order; a failed pose never is; with none verified, "no scene"."""
+    import numpy as np
+
+    from sceneloc.localization.localizer import LocalizationResult
+
+    class Stub:
+        def __init__(self, result):
+            self.result = result
+
+        def localize(self, image, K=None, name=None, query=None):
+            return self.result
+
+    def ok(agreement):
+        return LocalizationResult("q", "ok", inliers=agreement, points=1200, network_agreement=agreement,
+                                  cam_from_world=np.eye(4))
+
+    failed = LocalizationResult("q", "failed", "unconfirmed: too few")
+    selector = SceneSelector.__new__(SceneSelector)  # the choice alone: no models to load
+    selector.localizers = {"c": Stub(failed), "a": Stub(ok(300)), "b": Stub(ok(600))}
+    selector.rank = lambda image, name=None, query=None: ([("c", 0.9), ("a", 0.8), ("b", 0.7)], {})
+    selector.top_k = 3
+    s = selector.localize(np.zeros((8, 8, 3), np.uint8), name="q")
+    assert s.scene == "b" and s.result.network_agreement == 600
+    assert [c["scene"] for c in s.candidates] == ["c", "a", "b"] and s.candidates[0]["status"] == "failed"
+    selector.top_k = 2  # "b" is not tried
+    assert selector.localize(np.zeros((8, 8, 3), np.uint8), name="q").scene == "a"
+    selector.localizers = {"c": Stub(failed), "a": Stub(failed), "b": Stub(failed)}
+    s = selector.localize(np.zeros((8, 8, 3), np.uint8), name="q")
+    assert s.scene is None and s.result.reason.startswith("no scene") and "c: unconfirmed" in s.result.reason
