@@ -298,7 +298,9 @@ def test_benchmark_with_sfm_poses(sift_scene, tmp_path):
                   for im in doc["images"] if im["registered"] and im["name"].split(".")[0] in gt]
     assert len(centre_err) >= 10
     map_err_m = float(np.median(centre_err))
-    assert map_err_m < 0.25, map_err_m  # in the scene's frame and units: the room is 4 m across
+    # in the scene's frame and units (the room is 4 m across): a right map was 2.8 mm off in the median, the same
+    # map scaled by 0.9 after its alignment 7.6 cm (2026-12-21), which the 0.25 m this bound was before let through
+    assert map_err_m < 0.03, map_err_m
     assert alignment["center_error_m"]["median"] == pytest.approx(map_err_m, rel=0.05, abs=1e-4)
     assert entry["frames"] == 20 and entry["localized"] >= 14, entry
     assert entry["median_t_m"] < 2 * map_err_m + 0.05, (entry, map_err_m)
