@@ -27,13 +27,13 @@ from tqdm import tqdm
 from sceneloc import __version__
 from sceneloc.errors import InputError
 from sceneloc.files import atomic_torch_save
+from sceneloc.localization.trust import SceneExtent
 from sceneloc.network import int8
 from sceneloc.network.encoders import ENCODERS, FROM_PRETRAINED, FROZEN, fit_batchnorm, pretrained_encoder
 from sceneloc.network.keyframes import Keyframes
 from sceneloc.network.model import OUTPUT_STRIDE, SceneCoordNet, arch_kwargs, encoder_arch, fuse_conv_bn, normalise_gray
 from sceneloc.network.model_file import model_in_memory, save_model
 from sceneloc.runtime import autocast, cpu_has_fast_bf16, numpy_without_hugepages, pick_device
-from sceneloc.localization.trust import SceneExtent
 from sceneloc.training.auto import (
     Validation,
     cycle_minutes,
