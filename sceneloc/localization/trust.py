@@ -4,8 +4,9 @@ A pose from the keyframes (corner matches with stored training views) is ok only
 agree with it: at least :data:`MIN_NETWORK_AGREEMENT` of them within the inlier threshold under that pose. A
 pose from the network alone is ok only where a large enough share of its cells are inliers; where keyframes
 were there and could not confirm it, that share must be larger (:data:`MIN_SHARE_UNCONFIRMED`): on Lund, the
-network's poses that the keyframes did not confirm were the wrong ones. With ``--refine none`` on a model that has
-keyframes the pose stays the network's, and the keyframes check it: started from it, they must land within
+network's poses that the keyframes did not confirm were the wrong ones. With ``--refine none`` or ``check`` on a model that
+has keyframes the pose stays the network's, and the keyframes check it (in a ``check`` session: those matched near
+the prior): started from it, they must land within
 :attr:`SceneExtent.check_max_shift` / :data:`CHECK_MAX_ROTATION_DEG` of it (:func:`disagrees`), or, where they find
 no pose, the share rule applies. The figures behind these thresholds: docs/experiments/2026-12-18_trust.md.
 """
