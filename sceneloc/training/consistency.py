@@ -25,8 +25,10 @@ from sceneloc.network.keyframes import Keyframes
 from sceneloc.network.model_file import SceneModel
 
 SAMPLE = 100  # keyframes (and views) measured: evenly spaced, so that 1,000 keyframes cost what 100 do
-# tum_fr1_rpy: keyframes 4.4 cm at the 90th percentile, the network 1.9 cm; the default room 0.3 cm against
-# 100 cm, dino_ring 0.7 mm against ... (docs/experiments/2026-12-21_keyframe-consistency.md)
+# 90th percentiles, keyframes against the network: tum_fr1_rpy 4.4 cm against 1.9-2.5 cm (check); the default
+# room 0.9 mm against 3.9 cm, dino_ring 0.7 against 21 mm, Strecha 0.2-1.3 cm against 7.6-22 cm (refine). Only
+# TUM comes near the margin (1.8-2.3x); it keeps refinement where the two are close
+# (docs/experiments/2026-12-21_keyframe-consistency.md)
 KEYFRAMES_WORSE = 1.5
 MIN_MEASURED = 8  # fewer keyframes with a pose from their neighbours: no evidence against them, they refine
 
