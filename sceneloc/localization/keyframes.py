@@ -82,7 +82,8 @@ def _solve(uv, xyz, K, width, iterations, min_inliers, precise: bool = True):
     # far fewer iterations where few matches agree (docs/method.md, "Figures behind the code")
     # a pose that fewer than RETRIEVAL_MIN_SHARE of the matches agree with fails, near the prior or not
 
-    # not precise: RANSAC's pose as it is, for a check that compares it within centimetres (7 ms of 12 saved)
+    # not precise: no Cauchy polish, for a pose that only checks another within centimetres (5 ms of 12 saved;
+    # LM stays: without it two right tum_fr1_rpy poses failed the check, docs/experiments/2026-12-21_keyframe-consistency.md)
     r = solve_pose(uv, xyz, K, threshold_px=THRESHOLD_PX * width / 640.0, iterations=iterations,
                    min_inliers=min_inliers, flags=None, robust_scale=ROBUST_SCALE if precise else 0.0)
     if r.ok and r.num_inliers < RETRIEVAL_MIN_SHARE * len(uv):
@@ -102,7 +103,7 @@ def refine_pose(kf: Keyframes, gray_hw: np.ndarray, K: np.ndarray, prior_cam_fro
     and one with fewer than ``RETRIEVAL_MIN_SHARE`` never.
     ``gray_hw`` is the query at the size ``K`` describes; ``corners`` its :func:`detect` output (with the
     keyframes' ``Keyframes.detector``) where that is already at hand; ``detector`` defaults to that one.
-    ``precise`` False skips the LM and Cauchy steps after RANSAC: for a pose that only checks another.
+    ``precise`` False skips the Cauchy step after RANSAC and LM: for a pose that only checks another.
     """
     w = gray_hw.shape[1]
     uv, des = detect(gray_hw, detector or kf.detector()) if corners is None else corners

@@ -322,7 +322,7 @@ class Localizer:
                     res.keyframe_mode, res.keyframe_inliers = tracked.mode, tracked.num_inliers
                     res.time_ms_keyframes = t_tracking
                 elif check:
-                    verdict = self._check_network_pose(res, rgb, gem_c)
+                    verdict = self._check_network_pose(res, rgb, gem_c, gray, corners)
                 res.network_agreement, why = self._verdict(res.cam_from_world, uv, xyz, K, thr, "", res.inliers,
                                                            res.points, check, verdict)
                 if not why:
@@ -361,10 +361,11 @@ class Localizer:
                 polish_network_pose()  # the network's pose stands
             res.time_ms_keyframes += t_tracking  # the keyframes near the prior were matched too
         elif stand_in and not res.ok:
-            self._refine_with_keyframes(res, rgb, gem_c, lambda: None)  # by descriptor: there is no network pose
+            # by descriptor: there is no network pose
+            self._refine_with_keyframes(res, rgb, gem_c, lambda: None, gray, corners)
         verdict = None  # --refine none on a model with keyframes: theirs on the network's pose (None: they found none)
         if res.ok and check and res.refinement != "keyframes":
-            verdict = self._check_network_pose(res, rgb, gem_c)
+            verdict = self._check_network_pose(res, rgb, gem_c, gray, corners)
         if res.ok:
             res.network_agreement, why = self._verdict(res.cam_from_world, uv, xyz, K, thr, res.refinement, res.inliers,
                                                        res.points, use_kf or check or stand_in, verdict)
@@ -390,14 +391,17 @@ class Localizer:
             why = ambiguous(agreement, rolled)
         return agreement, why
 
-    def _check_network_pose(self, res: LocalizationResult, rgb: np.ndarray, gem_c: np.ndarray | None) -> str | None:
+    def _check_network_pose(self, res: LocalizationResult, rgb: np.ndarray, gem_c: np.ndarray | None,
+                            gray: np.ndarray | None = None,
+                            corners: tuple[np.ndarray, np.ndarray] | None = None) -> str | None:
         """``--refine none``: the pose stays the network's and the keyframes are the independent evidence for it.
         Started from it (and by descriptor where that fails), do they find a pose near it? "" where they do, why
         not where they find another, None where they find none (then the share rule decides, as when the
         keyframes do not confirm a pose of the default path)."""
         t = time.perf_counter()
-        gray, corners = self._keyframe_corners(rgb)
-        # their pose is compared within centimetres, not output: RANSAC's as it is
+        if corners is None:  # a session's prior path may have detected them already
+            gray, corners = self._keyframe_corners(rgb)
+        # their pose is compared within centimetres, not output: no Cauchy polish
         kr = refine_pose(self.model.keyframes, gray, res.K, res.cam_from_world, None, corners=corners, precise=False)
         if not confident(kr) and gem_c is not None:
             # by descriptor among all keyframes: refine_pose's own retrieval skips those tried near the prior, and

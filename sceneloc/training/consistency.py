@@ -49,12 +49,14 @@ class Consistency:
     refine: bool
 
     def to_meta(self) -> dict:
-        return {k: (round(v, 6) if isinstance(v, float) and math.isfinite(v) else None if isinstance(v, float) else v)
-                for k, v in self.__dict__.items()}
+        """Plain values for the model file: distances rounded, inf (nothing measured) as None."""
+        def plain(v):
+            return (round(v, 6) if math.isfinite(v) else None) if isinstance(v, float) else v
+        return {k: plain(v) for k, v in self.__dict__.items()}
 
     def summary(self, length) -> str:
         """One line for a person; ``length`` formats a distance (trust.SceneExtent.length)."""
-        if not self.keyframes_measured or not self.network_measured:
+        if min(self.keyframes_measured, self.network_measured) < MIN_MEASURED:  # as decide() has it
             return "keyframes refine the network's poses (too few measured to compare)"
         verb = "refine the network's poses" if self.refine else "only check the network's poses"
         return (f"keyframes {verb}: their poses agree with each other to {length(self.keyframes_p90_t)} / "

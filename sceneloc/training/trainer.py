@@ -299,7 +299,7 @@ def _train(scene, model_path, minutes, iterations, supervision, device, resume, 
     if not encoder_final:  # no head phase ran last (head_fraction 0)
         keyframes, keyframe_s = _build_keyframes(scene, net, ts, cfg, progress, left_out, view_distance)
     if keyframes is not None:
-        if consistency is None or not auto:  # --minutes auto measured it on the last cycle's model, this one
+        if consistency is None:  # else --minutes auto measured it on the last cycle's model, this one
             consistency = _consistency(model_in_memory(net.eval(), meta, keyframes, dev, cfg.encoder_file), keyframes,
                                        ts, dev, kf_errors, progress)
         meta["keyframes"] = {"count": len(keyframes), "points": int(keyframes.offsets[-1]),
