@@ -25,10 +25,12 @@ from sceneloc.network.model_file import SceneModel
 RIGHT_T_M, RIGHT_R_DEG, RIGHT_T_SPREAD, RIGHT_T_VIEW_DISTANCE = 0.05, 5.0, 0.01, 0.05
 # every held-out view within 5 cm / 5 deg and their median within this share of the thresholds: done
 CONVERGED_SHARE = 0.3
-# ... and the network alone right on at least this share of them: after 2 minutes on the default room the
-# keyframes had 8/8 and the network 1/8, and the whole benchmark gave 91.3% (network alone 7.7%), the
-# network's agreement being what makes a keyframe pose trusted (docs/experiments/2026-12-18_build-to-accuracy.md)
-CONVERGED_NETWORK_SHARE = 0.5
+# ... and the network alone right on at least this share of them. 0.5 (after 2 minutes on the default room the
+# keyframes had 8/8 and the network 1/8: docs/experiments/2026-12-18_build-to-accuracy.md) stopped the default
+# room after 1.5 minutes at 6/8 with the network alone at 58.7% of the test lap; all of them: the network is
+# trained until it carries the pose itself (issue 32; docs/experiments/2026-12-21_stop-at-the-noise-floor.md)
+CONVERGED_NETWORK_SHARE = 1.0
+PLATEAU_NETWORK_SHARE = 0.5  # a plateau needs the network alone right on this share of them (stop_reason)
 PLATEAU_GAIN = 0.8  # a cycle whose median translation error is not below this share of the last one's: a plateau
 MIN_VIEWS_TO_HOLD_OUT = 12  # scenes with fewer training views train one cycle (nothing to spare)
 # Video: neighbouring views are near-duplicates, so a single held-out frame between two training frames is far
@@ -146,25 +148,30 @@ def validate(model: SceneModel, views, device: str, minutes: float, thr_t: float
                       float(np.median(e[:, 1])), thr_t, metric)
 
 
-def stop_reason(history: list[Validation], done: float, cap: float, noise_t: float = 0.0) -> str:
+def stop_reason(history: list[Validation], done: float, cap: float, noise_t: float = 0.0,
+                noise_r_deg: float = 0.0) -> str:
     """Why to stop after the last cycle of ``history`` ("" to go on); ``done``: minutes trained, ``cap``: the most.
 
-    ``noise_t``: how far the training poses themselves disagree (the keyframes' median, training.consistency); a
-    median that fell by less than that did not improve. On tum_fr1_rpy (keyframes 1.4 cm apart) held-out medians of
-    2.9, 2.2, 1.5 and 2.5 cm over four cycles kept passing the 20% test, to the 10-minute cap, while the network
-    alone had 8 of 8 views right throughout (docs/experiments/2026-12-21_keyframe-consistency.md)."""
+    ``noise_t``, ``noise_r_deg``: how far the training poses themselves disagree (the keyframes' medians,
+    training.consistency). A held-out view's error is measured against its own training pose, so it is at most
+    the true error plus that pose's: the converged bound is widened by them, and a median that fell by less than
+    ``noise_t`` did not improve. On tum_fr1_rpy (keyframes 1.4 cm / 0.86 deg apart) held-out medians of 2.9, 2.2,
+    1.5 and 2.5 cm over four cycles kept passing the 20% test, to the 10-minute cap, while the network alone had 8
+    of 8 views right throughout (docs/experiments/2026-12-21_keyframe-consistency.md); the first cycle's 2.6 cm /
+    1.65 deg could never reach 1.5 cm / 1.5 deg (docs/experiments/2026-12-21_stop-at-the-noise-floor.md)."""
     last = history[-1]
     # right = ok and within the thresholds, and a keyframe pose is ok only where the network's cells agree with it
     # (sceneloc/localization/trust.py): a barely trained network does not pass as converged behind its keyframes
     if (last.right == last.views and last.right_network >= CONVERGED_NETWORK_SHARE * last.views
-            and last.median_t <= CONVERGED_SHARE * last.threshold_t and last.median_r_deg <= CONVERGED_SHARE * RIGHT_R_DEG):
+            and last.median_t <= CONVERGED_SHARE * last.threshold_t + noise_t
+            and last.median_r_deg <= CONVERGED_SHARE * RIGHT_R_DEG + noise_r_deg):
         return (f"converged: all {last.views} held-out views within the thresholds, median {_fmt_t(last)} / "
                 f"{last.median_r_deg:.2f} deg ({last.right_network} with the network alone)")
     # a plateau only once the network alone is right on half the views too: on 2,100 views of the default room
     # the keyframes had 8/8 from the first cycle and the network 0/8 after two, and stopping there left the
     # network alone at 0% of the test lap where the 600-view room, trained on to 8/8, had 71%
     # (docs/experiments/2026-12-21_scenes-of-real-size.md)
-    if len(history) >= 2 and last.right_network >= CONVERGED_NETWORK_SHARE * last.views:
+    if len(history) >= 2 and last.right_network >= PLATEAU_NETWORK_SHARE * last.views:
         prev = history[-2]
         if (last.right <= prev.right and last.right_network <= prev.right_network
                 and not (last.median_t < PLATEAU_GAIN * prev.median_t and prev.median_t - last.median_t > noise_t)):

@@ -47,6 +47,7 @@ class Consistency:
     network_p90_r_deg: float
     network_measured: int
     refine: bool
+    keyframes_median_r_deg: float = 0.0  # last: the auto stop's noise floor in rotation (training.auto.stop_reason)
 
     def to_meta(self) -> dict:
         """Plain values for the model file: distances rounded, inf (nothing measured) as None."""
@@ -64,13 +65,14 @@ class Consistency:
                 f"{length(self.network_p90_t)} / {self.network_p90_r_deg:.1f} deg")
 
 
-def _stats(err_n2: np.ndarray) -> tuple[float, float, float, int]:
+def _stats(err_n2: np.ndarray) -> tuple[float, float, float, int, float]:
+    """(median distance, 90th percentile distance, 90th percentile degrees, measured, median degrees)."""
     fin = np.isfinite(err_n2[:, 0])
     if not fin.any():
-        return math.inf, math.inf, math.inf, 0
+        return math.inf, math.inf, math.inf, 0, math.inf
     e = err_n2[fin]
     return (float(np.median(e[:, 0])), float(np.percentile(e[:, 0], 90)),
-            math.degrees(float(np.percentile(e[:, 1], 90))), int(fin.sum()))
+            math.degrees(float(np.percentile(e[:, 1], 90))), int(fin.sum()), math.degrees(float(np.median(e[:, 1]))))
 
 
 def network_errors(model: SceneModel, keyframes: Keyframes, views: dict[str, tuple[np.ndarray, np.ndarray]],
@@ -112,4 +114,4 @@ def decide(keyframe_err: np.ndarray, network_err: np.ndarray) -> Consistency:
     refine = True
     if kf[3] >= MIN_MEASURED and net[3] >= MIN_MEASURED:
         refine = not kf[1] > KEYFRAMES_WORSE * net[1]
-    return Consistency(kf[0], kf[1], kf[2], kf[3], net[0], net[1], net[2], net[3], refine)
+    return Consistency(*kf[:4], *net[:4], refine, keyframes_median_r_deg=kf[4])

@@ -72,8 +72,10 @@ def test_held_out_stretches_of_a_video_are_whole_and_validate_inside():
 def test_stop_reasons():
     # every held-out view right, with the keyframes and the network alone, well within the thresholds
     assert stop_reason([v(8, 8, 0.005)], 1.0, 10.0).startswith("converged")
-    assert "4 with the network alone" in stop_reason([v(8, 4, 0.005)], 1.0, 10.0)
-    assert stop_reason([v(8, 3, 0.005)], 1.0, 10.0) == ""  # the keyframes alone do not make a model converged
+    assert "8 with the network alone" in stop_reason([v(8, 8, 0.005)], 1.0, 10.0)
+    # the keyframes alone do not make a model converged: the network must be right on every held-out view
+    assert stop_reason([v(8, 7, 0.005)], 1.0, 10.0) == ""
+    assert stop_reason([v(8, 3, 0.005)], 1.0, 10.0) == ""
     assert stop_reason([v(8, 8, 0.04)], 1.0, 10.0) == ""  # right, but not well within the thresholds
     assert stop_reason([v(6, 4, 0.04), v(7, 5, 0.03)], 2.0, 10.0) == ""  # better: go on
     assert stop_reason([v(7, 5, 0.03), v(7, 5, 0.029)], 4.0, 10.0).startswith("plateau")
@@ -86,9 +88,18 @@ def test_stop_reasons():
     assert "inf" in stop_reason([v(4, 4, math.inf), v(4, 4, math.inf)], 4.0, 10.0)  # a plateau without a median
     assert stop_reason([v(0, 0, math.inf), v(0, 0, math.inf)], 10.0, 10.0).startswith("cap")
     # tum_fr1_rpy's medians: 2.9 -> 2.2 cm is 24% better but within the 1.4 cm its training poses disagree by
-    assert stop_reason([v(8, 8, 0.029), v(8, 8, 0.022)], 3.0, 10.0) == ""
-    assert stop_reason([v(8, 8, 0.029), v(8, 8, 0.022)], 3.0, 10.0, noise_t=0.014).startswith("plateau")
-    assert stop_reason([v(8, 8, 0.039), v(8, 8, 0.022)], 3.0, 10.0, noise_t=0.014) == ""  # beyond the noise
+    # (the network on 7 of 8, so that the rule is the plateau's, not the converged one's)
+    assert stop_reason([v(8, 7, 0.029), v(8, 7, 0.022)], 3.0, 10.0) == ""
+    assert stop_reason([v(8, 7, 0.029), v(8, 7, 0.022)], 3.0, 10.0, noise_t=0.014).startswith("plateau")
+    assert stop_reason([v(8, 7, 0.039), v(8, 7, 0.022)], 3.0, 10.0, noise_t=0.014) == ""  # beyond the noise
+    # tum_fr1_rpy's first cycle, 2.6 cm / 1.65 deg against poses 1.36 cm / 0.86 deg apart: within 1.5 cm / 1.5 deg
+    # of them, so converged; without the noise, or with one that does not cover it, not
+    tum = v(8, 8, 0.026, median_r=1.65)
+    assert stop_reason([tum], 1.5, 10.0, noise_t=0.0136, noise_r_deg=0.86).startswith("converged")
+    assert stop_reason([tum], 1.5, 10.0) == ""
+    assert stop_reason([tum], 1.5, 10.0, noise_t=0.0136, noise_r_deg=0.1) == ""  # the rotation is beyond it
+    assert stop_reason([tum], 1.5, 10.0, noise_t=0.005, noise_r_deg=0.86) == ""  # the translation is
+    assert stop_reason([v(8, 7, 0.026, median_r=1.65)], 1.5, 10.0, noise_t=0.0136, noise_r_deg=0.86) == ""
 
 
 def test_threshold_is_metric_or_a_share_of_the_camera_spread():

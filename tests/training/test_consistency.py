@@ -23,6 +23,11 @@ def test_keyframes_refine_unless_clearly_less_precise_than_the_network():
     c = decide(_errors(0.044), _errors(0.019))
     assert not c.refine and c.keyframes_p90_t == pytest.approx(np.percentile(np.linspace(0.0022, 0.044, 20), 90))
     assert c.keyframes_measured == c.network_measured == 20
+    # the medians the auto stop widens its bound by: 20 errors of 2.2 to 44 mm (and 10x as many tenths of a degree)
+    t = np.linspace(0.0022, 0.044, 20)
+    assert c.keyframes_median_t == pytest.approx(np.median(t))
+    assert c.keyframes_median_r_deg == pytest.approx(math.degrees(np.median(np.radians(10 * t))))
+    assert "keyframes_median_r_deg" in c.to_meta()
     # the default room's: keyframes 3 mm, the network metres off
     assert decide(_errors(0.003), _errors(1.0)).refine
     # within the margin the keyframes keep refining
