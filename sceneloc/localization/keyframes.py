@@ -18,6 +18,12 @@ from sceneloc.localization.pnp import ROBUST_SCALE, PnPResult, solve_pose
 from sceneloc.network.keyframes import RATIO, Keyframes, detect
 
 PRIOR_KEYFRAMES = 3  # keyframes matched when the network gave a pose
+# ... when the pose only checks another (``refine_pose(precise=False)``: --refine none / check, and a check
+# session's prior): the one nearest. It is compared within centimetres, and on tum_fr1_rpy, whose keyframes
+# disagree with each other by centimetres, three near a pose 1 cm from the truth gave a confident pose on 47 of 57
+# test frames in 10.5 ms, one on 57 in 5.3 ms (the default room: 300 of 300 either way, 13.1 against 4.3 ms;
+# docs/experiments/2026-12-21_one-keyframe-checks.md)
+CHECK_KEYFRAMES = 1
 RETRIEVAL_KEYFRAMES = 3  # keyframes matched when it did not
 GATE_PX = 40.0  # at 640 px width: a match must reproject this close under the network's pose
 THRESHOLD_PX = 3.0  # RANSAC threshold at 640 px width (ORB and SIFT corners are within a pixel or two)
@@ -103,7 +109,9 @@ def refine_pose(kf: Keyframes, gray_hw: np.ndarray, K: np.ndarray, prior_cam_fro
     and one with fewer than ``RETRIEVAL_MIN_SHARE`` never.
     ``gray_hw`` is the query at the size ``K`` describes; ``corners`` its :func:`detect` output (with the
     keyframes' ``Keyframes.detector``) where that is already at hand; ``detector`` defaults to that one.
-    ``precise`` False skips the Cauchy step after RANSAC and LM: for a pose that only checks another.
+    ``precise`` False, for a pose that only checks another: the :data:`CHECK_KEYFRAMES` nearest the prior are
+    matched first (the usual ``PRIOR_KEYFRAMES`` where they give no confident pose), and the Cauchy step after
+    RANSAC and LM is skipped.
     """
     w = gray_hw.shape[1]
     uv, des = detect(gray_hw, detector or kf.detector()) if corners is None else corners
@@ -113,17 +121,20 @@ def refine_pose(kf: Keyframes, gray_hw: np.ndarray, K: np.ndarray, prior_cam_fro
     reason = "keyframes: no prior pose and no descriptor"
     weak = None  # a pose near the prior that too few of its matches agree with
     if prior_cam_from_world is not None:
-        ids = kf.nearest(prior_cam_from_world, PRIOR_KEYFRAMES)
-        tried = set(ids.tolist())
-        quv, xyz = _matches(kf, ids, uv, des, K, prior_cam_from_world, GATE_PX * w / 640.0)
-        r = _solve(quv, xyz, K, w, 200, min_inliers, precise)
-        if r.ok:
-            r.keyframes, r.mode = sorted(tried), "prior"
-            weak = r
-            if confident(weak):
-                return weak
-        else:
-            reason = f"keyframes near the network's pose: {r.reason}"
+        nearest = kf.nearest(prior_cam_from_world, PRIOR_KEYFRAMES)
+        # a check tries the nearest keyframe alone first, then the usual few
+        for ids in ([nearest] if precise or len(nearest) <= CHECK_KEYFRAMES else [nearest[:CHECK_KEYFRAMES], nearest]):
+            tried = set(ids.tolist())
+            quv, xyz = _matches(kf, ids, uv, des, K, prior_cam_from_world, GATE_PX * w / 640.0)
+            r = _solve(quv, xyz, K, w, 200, min_inliers, precise)
+            if r.ok:
+                r.keyframes, r.mode = sorted(tried), "prior"
+                if weak is None or r.num_inliers > weak.num_inliers:
+                    weak = r
+                if confident(r):
+                    return r
+            else:
+                reason = f"keyframes near the network's pose: {r.reason}"
     if gem_c is not None:
         ids = [i for i in kf.most_similar(gem_c, RETRIEVAL_KEYFRAMES + len(tried)) if int(i) not in tried]
         ids = ids[:RETRIEVAL_KEYFRAMES]

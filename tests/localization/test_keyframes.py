@@ -83,6 +83,23 @@ def test_prior_pose_is_refined_to_millimetres(kf_scene, keyframes):
     assert np.median(errors) < 0.005, errors
 
 
+def test_a_check_matches_the_nearest_keyframe_first(kf_scene, keyframes):
+    # a pose that only checks another (precise=False) comes from the one keyframe nearest the prior where that
+    # gives a confident pose, else from the three nearest; either within the centimetres a check compares at
+    scene = load_scene(kf_scene)
+    alone = 0
+    for f in scene.test[::2]:
+        prior = _perturbed(f.cam_from_world, 0.04, 1.5)
+        r = refine_pose(keyframes, _gray(scene, f), scene.K, prior, precise=False)
+        assert r.ok and r.mode == "prior", (f.name, r.reason)
+        nearest = keyframes.nearest(prior, 3).tolist()
+        assert r.keyframes in (nearest[:1], sorted(nearest)), (r.keyframes, nearest)
+        alone += r.keyframes == nearest[:1]
+        dt, dr = pose_error(r.cam_from_world, f.cam_from_world)
+        assert dt < 0.02 and np.degrees(dr) < 1.0, (f.name, dt, np.degrees(dr))
+    assert alone >= 1  # this scene's keyframes are far apart, yet the nearest alone serves some frames
+
+
 def test_gated_matches_reproject_within_the_gate(kf_scene, keyframes):
     """With a prior, every match's point projects within the gate of its corner under that prior, in front of
     the camera; the true pose's matches are mostly right to a few pixels."""
