@@ -412,6 +412,7 @@ class Localizer:
         res.time_ms_keyframes = 1000 * (time.perf_counter() - t)
         if not kr.ok or self._too_far(kr.cam_from_world):
             return None
+        res.keyframe_mode, res.keyframe_inliers = kr.mode, kr.num_inliers  # the check's evidence, in the result
         return disagrees(res.cam_from_world, kr.cam_from_world, self._extent)
 
     def _refine_with_keyframes(self, res: LocalizationResult, rgb: np.ndarray, gem_c: np.ndarray,

@@ -24,6 +24,7 @@ from sceneloc.errors import InputError
 from sceneloc.geometry import invert_rigid, make_rigid, matrix_from_quat_wxyz, pose_error
 from sceneloc.localization.localizer import PRIOR_MAX_ROTATION_RAD, Localizer
 from sceneloc.localization.tracking import Track
+from sceneloc.localization.trust import MIN_NETWORK_AGREEMENT
 from sceneloc.localization.uploads import decode_image
 from sceneloc.scenes.sevenscenes import load_scene
 from sceneloc.scenes.synthetic import make_room, make_trajectory, render
@@ -200,6 +201,47 @@ def test_a_session_tracks_and_falls_back_where_the_prior_disagrees(svc, video):
     assert dt < 0.2
     assert svc.http.delete("/v1/scenes/small/sessions/cam-1").status_code == 204
     assert svc.http.delete("/v1/scenes/small/sessions/cam-1").json()["error"] == "unknown_session"
+
+
+def test_a_session_whose_prior_drifts_gets_no_pose_from_it(trained_kf_model, kf_scene):
+    """Issue 33's drift test through the service (tests/localization/test_tracking.py has it in process): the
+    session's last poses are moved 30 cm / 10 deg off, as a drifting track's would be. No ok pose may come from
+    that prior: each is within 2 cm / 1 deg of the truth (full relocalization's, or the keyframes' that found the
+    camera despite the prior), where a pose from the drifted prior would be 30 cm / 10 deg off. (Check mode has
+    no such test: the test model's network alone finds 21-27 inliers of 1200, so every pose is a stand-in.)"""
+    room = make_room(1)  # kf_scene's room and the start of its first lap, rendered video-like (2 deg apart)
+    K = load_scene(kf_scene).K
+    frames = []
+    for world_from_cam in make_trajectory(1001, 200, room)[:9]:
+        rgb, _ = render(room, K, invert_rigid(world_from_cam), 320, 240)
+        frames.append((_png(rgb), invert_rigid(world_from_cam)))
+    with running(trained_kf_model) as (url, service), httpx.Client(base_url=url, timeout=60) as http:
+        def post(png):
+            r = http.post("/v1/scenes/room/localize", content=png, params={"session": "drift"},
+                          headers={"Content-Type": "image/png"})
+            assert r.status_code == 200, r.text
+            return r.json()["results"][0]
+
+        recs = [post(png) for png, _ in frames[:4]]
+        assert all(d["status"] == "ok" for d in recs) and sum(d["prior_used"] for d in recs) >= 2, recs
+        track, new = service.server.config.app.state.sessions.get("room", "drift")
+        assert not new and len(track.history) == 2
+        drifted = [make_rigid(_turn(10.0), np.array([0.3, -0.3, 0.3]) / np.sqrt(3)) @ T for T in track.history]
+        track.history = drifted
+        dt, dr = pose_error(track.predict(), frames[4][1])
+        assert 0.25 < dt < 0.4 and 8 < np.degrees(dr) < 12, (dt, np.degrees(dr))
+        for i, (png, truth) in enumerate(frames[4:]):
+            d = post(png)
+            if i == 0:
+                assert d["prior_used"] or d["fallback"], d  # the service's localizer got the drifted prior
+            if d["status"] == "ok":
+                dt, dr = pose_error(_cam_from_world(d), truth)
+                assert dt < 0.02 and np.degrees(dr) < 1.0, (i, d["prior_used"], dt, np.degrees(dr))
+                assert d["network_agreement"] >= MIN_NETWORK_AGREEMENT, d  # the verdict ran on it
+
+
+def _turn(deg: float, axis=(0.6, -0.8, 0.0)) -> np.ndarray:
+    return cv2.Rodrigues(np.radians(deg) * np.asarray(axis, float))[0]
 
 
 def test_a_folder_serves_each_model_as_a_scene(small_model, trained_kf_model, kf_scene, tmp_path):
