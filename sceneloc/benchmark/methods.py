@@ -2,7 +2,8 @@
 
 With two or more cores, the sift map can be built in a separate process on one core while sceneloc trains
 on the others (``SiftBuild``): sceneloc trains with one thread per core it has, and the sift map does not
-wait for it. Queries always run alone, so their times are not shared with other work.
+wait for it. Queries always run alone, so their times are not shared with other work, and sceneloc's in a
+fresh process of their own (``queries_in_child``), not in the one that trained.
 """
 from __future__ import annotations
 
@@ -84,6 +85,66 @@ def run_sceneloc(scene: Scene, train_source: Path, model_path: Path, reuse: bool
     run.map_bytes = model_path.stat().st_size
     if before_queries is not None:
         before_queries()
+    runs = queries_in_child(scene, model_path, device, precision, refine, progress)
+    runs[0].notes[:0] = run.notes
+    for r in runs:
+        r.build_s, r.map_bytes = run.build_s, run.map_bytes
+    return runs
+
+
+def queries_in_child(scene: Scene, model_path: Path, device: str, precision: str, refine: str,
+                     progress: bool) -> list[MethodRun]:
+    """:func:`query_sceneloc` in a fresh process: a query's time is that of a process that only localizes, as a
+    user's is, not of the one that trained. The models of 600 and 6,900 views of the default room took 40.0 and
+    55.1 ms a query in the processes that trained them, 27.9 and 27.7 ms in a fresh one
+    (docs/experiments/2026-12-21_scenes-of-real-size.md). A script that calls this (or ``sceneloc.benchmark``)
+    must guard its top level with ``if __name__ == "__main__":``, as any multiprocessing "spawn" caller must: the
+    child imports the script again."""
+    import torch
+
+    ctx = mp.get_context("spawn")  # no fork of a process holding torch threads
+    recv, send = ctx.Pipe(duplex=False)
+    child = ctx.Process(target=_query_child, args=(scene, str(model_path), device, precision, refine, progress,
+                                                   torch.get_num_threads(), send), daemon=True)
+    child.start()
+    send.close()
+    try:
+        status, value = recv.recv()
+    except EOFError:
+        status, value = "error", f"the query process ended without a result (exit code {child.exitcode})"
+    finally:
+        child.join()
+    if status == "input":
+        raise InputError(value)
+    if status != "ok":
+        raise RuntimeError(f"querying {model_path} failed in its process:\n{value}")
+    return [MethodRun(m, cam_from_world=poses, query_ms=times, notes=notes) for m, poses, times, notes in value]
+
+
+def _query_child(scene: Scene, model_path: str, device: str, precision: str, refine: str, progress: bool,
+                 threads: int, conn) -> None:
+    """Child process of :func:`queries_in_child`: the runs' fields, or the error, through ``conn``."""
+    import traceback
+
+    import torch
+
+    try:
+        torch.set_num_threads(threads)  # as the queries ran in the caller before (its report says so)
+        runs = query_sceneloc(scene, Path(model_path), device, precision, refine, progress)
+        conn.send(("ok", [(r.method, r.cam_from_world, r.query_ms, r.notes) for r in runs]))
+    except InputError as e:
+        conn.send(("input", str(e)))
+    except BaseException:  # noqa: BLE001 - the parent raises it with this traceback
+        conn.send(("error", traceback.format_exc()))
+    finally:
+        conn.close()
+
+
+def query_sceneloc(scene: Scene, model_path: Path, device: str, precision: str = "auto",
+                   refine: str = "auto", progress: bool = False) -> list[MethodRun]:
+    """Localize every test frame with the model; where the queries use keyframes, the network alone too
+    (``sceneloc_network``). Build time and map bytes are the caller's to fill."""
+    run = MethodRun("sceneloc")
     localizer = Localizer(model_path, device=device, precision=precision, refine=refine)
     run.notes.append(f"queries with the encoder in {localizer.precision}")
     if localizer.refine != "none":
@@ -116,7 +177,7 @@ def run_sceneloc(scene: Scene, train_source: Path, model_path: Path, reuse: bool
     _localize_all(scene, run, queries(localizer), progress)
     runs = [run]
     if localizer.refine != "none":
-        alone = MethodRun("sceneloc_network", build_s=run.build_s, map_bytes=run.map_bytes,
+        alone = MethodRun("sceneloc_network",
                           notes=["the same model's network alone: its RANSAC pose, LM and Cauchy refinement; the "
                                  "keyframes only check it (trust), their time in the query's (map bytes: the whole "
                                  "file)"])
