@@ -20,7 +20,7 @@ for f in frames:
     data.append((gray, corners, np.linalg.inv(f.world_from_cam)))
 rng=np.random.default_rng(0)
 for k in (3,2,1):
-    KF.PRIOR_KEYFRAMES=k
+    KF.PRIOR_KEYFRAMES = KF.CHECK_KEYFRAMES = k  # exactly k keyframes (CHECK_KEYFRAMES came after the study)
     ts, ok, errs, conf = [], 0, [], 0
     for gray, corners, gt in data:
         # a prior a little off, as constant velocity gives: 1 cm / 0.5 deg
