@@ -10,10 +10,12 @@ from __future__ import annotations
 import multiprocessing as mp
 import os
 import time
+import traceback
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import torch
 from tqdm import tqdm
 
 from sceneloc.benchmark.sift import SiftBaseline
@@ -100,8 +102,6 @@ def queries_in_child(scene: Scene, model_path: Path, device: str, precision: str
     (docs/experiments/2026-12-21_scenes-of-real-size.md). A script that calls this (or ``sceneloc.benchmark``)
     must guard its top level with ``if __name__ == "__main__":``, as any multiprocessing "spawn" caller must: the
     child imports the script again."""
-    import torch
-
     ctx = mp.get_context("spawn")  # no fork of a process holding torch threads
     recv, send = ctx.Pipe(duplex=False)
     child = ctx.Process(target=_query_child, args=(scene, str(model_path), device, precision, refine, progress,
@@ -124,10 +124,6 @@ def queries_in_child(scene: Scene, model_path: Path, device: str, precision: str
 def _query_child(scene: Scene, model_path: str, device: str, precision: str, refine: str, progress: bool,
                  threads: int, conn) -> None:
     """Child process of :func:`queries_in_child`: the runs' fields, or the error, through ``conn``."""
-    import traceback
-
-    import torch
-
     try:
         torch.set_num_threads(threads)  # as the queries ran in the caller before (its report says so)
         runs = query_sceneloc(scene, Path(model_path), device, precision, refine, progress)

@@ -122,8 +122,10 @@ def refine_pose(kf: Keyframes, gray_hw: np.ndarray, K: np.ndarray, prior_cam_fro
     weak = None  # a pose near the prior that too few of its matches agree with
     if prior_cam_from_world is not None:
         nearest = kf.nearest(prior_cam_from_world, PRIOR_KEYFRAMES)
-        # a check tries the nearest keyframe alone first, then the usual few
-        for ids in ([nearest] if precise or len(nearest) <= CHECK_KEYFRAMES else [nearest[:CHECK_KEYFRAMES], nearest]):
+        tries = [nearest]
+        if not precise and len(nearest) > CHECK_KEYFRAMES:  # a check: the nearest alone first, then the usual few
+            tries.insert(0, nearest[:CHECK_KEYFRAMES])
+        for ids in tries:
             tried = set(ids.tolist())
             quv, xyz = _matches(kf, ids, uv, des, K, prior_cam_from_world, GATE_PX * w / 640.0)
             r = _solve(quv, xyz, K, w, 200, min_inliers, precise)

@@ -55,6 +55,11 @@ class Consistency:
             return (round(v, 6) if math.isfinite(v) else None) if isinstance(v, float) else v
         return {k: plain(v) for k, v in self.__dict__.items()}
 
+    def noise_floor(self) -> tuple[float, float]:
+        """How far the keyframes' poses disagree with each other (median distance, degrees): what held-out views,
+        scored against poses like theirs, cannot get below (training.auto.stop_reason); 0 where none was measured."""
+        return tuple(x if math.isfinite(x) else 0.0 for x in (self.keyframes_median_t, self.keyframes_median_r_deg))
+
     def summary(self, length) -> str:
         """One line for a person; ``length`` formats a distance (trust.SceneExtent.length)."""
         if min(self.keyframes_measured, self.network_measured) < MIN_MEASURED:  # as decide() has it

@@ -284,9 +284,8 @@ def _train(scene, model_path, minutes, iterations, supervision, device, resume, 
         state["validation"] = [dataclasses.asdict(v) for v in history]
         v = history[-1]
         # held-out poses are checked against ground truth no better than the keyframes' poses agree with each other
-        noise = (consistency.keyframes_median_t, consistency.keyframes_median_r_deg) if consistency else (0.0, 0.0)
-        stop = stop_reason(history, done, cfg.max_minutes, noise_t=_finite_or_0(noise[0]),
-                           noise_r_deg=_finite_or_0(noise[1]))
+        noise_t, noise_r_deg = consistency.noise_floor() if consistency else (0.0, 0.0)
+        stop = stop_reason(history, done, cfg.max_minutes, noise_t=noise_t, noise_r_deg=noise_r_deg)
         _say(progress, f"train: after {done:g} min, {v.right}/{v.views} held-out views right with keyframes, "
                        f"{v.right_network}/{v.views} with the network alone" + (f"; stop ({stop})" if stop else ""))
         if stop:
@@ -464,10 +463,6 @@ def _build_keyframes(scene, net: SceneCoordNet, ts: TrainingSet, cfg: TrainConfi
         scene, fuse_conv_bn(net.encoder).eval(), ts.reference_K(), cfg.keyframes, progress,
         use_depth=ts.supervision == "depth", exclude=exclude, view_distance=view_distance)
     return keyframes, round(time.monotonic() - t0, 1)
-
-
-def _finite_or_0(x: float) -> float:
-    return x if math.isfinite(x) else 0.0
 
 
 def _consistency(model, keyframes: Keyframes | None, ts: TrainingSet, dev, cache: dict,
